@@ -1,0 +1,3 @@
+from tailctl.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,77 @@
+"""`tailctl <verb>`: the argparse front end.
+
+Each verb group lives in `tailctl.commands.<name>` and exposes ``register(subparsers,
+common)``; a handler returns the exit code: 0 ok, 1 fault, 2 usage. Known failures (a bad
+config, an unreachable device) print one line naming the cause instead of a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from tailctl import __version__
+from tailctl.config import ConfigError, Config, load, with_backend
+from tailctl.hal.bus import HardwareError
+
+EXIT_OK, EXIT_FAULT, EXIT_USAGE = 0, 1, 2
+
+COMMAND_MODULES = (
+    "tailctl.commands.config",
+    "tailctl.commands.valves",
+    "tailctl.commands.sensors",
+)
+
+
+class UsageError(Exception):
+    """A request that cannot be carried out as given (exit 2)."""
+
+
+def common_options() -> argparse.ArgumentParser:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("-c", "--config", metavar="FILE", help="YAML config (default: embedded)")
+    common.add_argument(
+        "--mock", action="store_true", help="use emulated chips instead of the real buses"
+    )
+    return common
+
+
+def config_from_args(args: argparse.Namespace) -> Config:
+    cfg = load(getattr(args, "config", None))
+    if getattr(args, "mock", False):
+        cfg = with_backend(cfg, "mock")
+    return cfg
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="tailctl", description="Control daemon and bench tools for a pneumatic soft tail."
+    )
+    parser.add_argument("--version", action="version", version=f"tailctl {__version__}")
+    sub = parser.add_subparsers(dest="verb", metavar="VERB")
+    sub.required = True
+    common = common_options()
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub, common)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except ConfigError as exc:
+        print(f"tailctl: config error: {exc}", file=sys.stderr)
+        return EXIT_FAULT
+    except HardwareError as exc:
+        print(f"tailctl: hardware error: {exc}", file=sys.stderr)
+        return EXIT_FAULT
+    except UsageError as exc:
+        print(f"tailctl: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("tailctl: interrupted", file=sys.stderr)
+        return 130

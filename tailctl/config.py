@@ -1,0 +1,409 @@
+"""YAML → frozen, typed configuration, validated with errors that name the key path.
+
+Each section is a frozen dataclass whose defaults describe a Raspberry Pi wired as DESIGN §3
+says. Field metadata carries the bounds (``span``) and allowed values (``choices``); the
+loader walks the dataclasses, so a new key needs only a field here. Unknown keys, wrong types
+and out-of-range values raise `ConfigError` with the path (``valves.map[3].inflate``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+
+N_CHANNELS = 10
+T = TypeVar("T")
+
+
+class ConfigError(ValueError):
+    """A configuration value that cannot be used; the message starts with its key path."""
+
+    def __init__(self, path: str, message: str) -> None:
+        super().__init__(f"{path}: {message}" if path else message)
+        self.path = path
+
+
+def span(lo: float, hi: float, unit: str = "", **kw: Any) -> Any:
+    """A field bounded to [lo, hi]; ``unit`` words the error (``pin 17 out of range 0..15``)."""
+    return field(metadata={"span": (lo, hi), "unit": unit}, **kw)
+
+
+def choice(*values: Any, default: Any) -> Any:
+    return field(default=default, metadata={"choices": values})
+
+
+# --------------------------------------------------------------------------------- hardware
+
+
+@dataclass(frozen=True)
+class HardwareConfig:
+    """Which buses to open: the Pi's real ones or emulated chips (``--mock`` overrides)."""
+
+    backend: str = choice("real", "mock", default="real")
+
+
+@dataclass(frozen=True)
+class I2CConfig:
+    bus: int = span(0, 255, "bus", default=1)
+    retries: int = span(0, 20, "retries", default=3)
+    retry_delay_us: int = span(0, 100_000, "µs", default=200)
+    baudrate_hz: int = span(10_000, 1_000_000, "Hz", default=400_000)
+
+
+@dataclass(frozen=True)
+class ChannelPins:
+    """Expander pins of one channel's inflate and deflate valve."""
+
+    inflate: int = span(0, 15, "pin", default=0)
+    deflate: int = span(0, 15, "pin", default=0)
+
+
+def _default_valve_map() -> tuple[ChannelPins, ...]:
+    return tuple(ChannelPins(inflate=k, deflate=k) for k in range(N_CHANNELS))
+
+
+@dataclass(frozen=True)
+class ValvesConfig:
+    inflate_address: int = span(0x20, 0x27, "address", default=0x20)
+    deflate_address: int = span(0x20, 0x27, "address", default=0x21)
+    # Pin low = valve energised: power-on, brown-out and a dead Pi leave the valves shut.
+    active_low: bool = True
+    map: tuple[ChannelPins, ...] = field(default_factory=_default_valve_map)
+
+
+@dataclass(frozen=True)
+class LineConfig:
+    """A GPIO line (CONVST, BUSY, RESET): a spare expander pin, a gpiod line, or none."""
+
+    backend: str = choice("none", "expander", "gpiod", default="none")
+    address: int = span(0x20, 0x27, "address", default=0x21)
+    pin: int = span(0, 15, "pin", default=10)
+    chip: str = "/dev/gpiochip0"
+    line: int = span(0, 511, "line", default=0)
+    active_low: bool = False
+
+
+@dataclass(frozen=True)
+class ADCDevice:
+    bus: int = span(0, 15, "bus", default=0)
+    cs: int = span(0, 7, "chip select", default=0)
+
+
+def _default_adc_devices() -> tuple[ADCDevice, ...]:
+    return (ADCDevice(bus=0, cs=0), ADCDevice(bus=0, cs=1))
+
+
+@dataclass(frozen=True)
+class ADCConfig:
+    devices: tuple[ADCDevice, ...] = field(default_factory=_default_adc_devices)
+    range_v: float = choice(5.0, 10.0, default=5.0)
+    spi_mode: int = span(0, 3, "mode", default=2)
+    spi_hz: int = span(100_000, 20_000_000, "Hz", default=5_000_000)
+    oversampling: int = span(0, 6, "log2 ratio", default=0)
+    convst: LineConfig = field(
+        default_factory=lambda: LineConfig(backend="expander", address=0x21, pin=10)
+    )
+    busy: LineConfig = field(default_factory=LineConfig)
+    reset: LineConfig = field(default_factory=LineConfig)
+    busy_timeout_us: int = span(5, 100_000, "µs", default=1_000)
+
+
+@dataclass(frozen=True)
+class SensorChannel:
+    device: int = span(0, 7, "device", default=0)
+    channel: int = span(0, 7, "channel", default=0)
+
+
+def _default_sensor_map() -> tuple[SensorChannel, ...]:
+    return tuple(SensorChannel(device=k // 8, channel=k % 8) for k in range(N_CHANNELS))
+
+
+@dataclass(frozen=True)
+class SensorsConfig:
+    map: tuple[SensorChannel, ...] = field(default_factory=_default_sensor_map)
+    supply_v: float = span(3.0, 5.5, "V", default=5.0)
+    full_scale_kpa: float = span(1.0, 10_000.0, "kPa", default=413.685)
+    # Outside [fault_low, fault_high]·Vs the SSC output means a wiring or sensor fault.
+    fault_low: float = span(0.0, 0.5, "fraction of Vs", default=0.05)
+    fault_high: float = span(0.5, 1.0, "fraction of Vs", default=0.95)
+    # This many identical consecutive codes on a channel = a frozen reading.
+    frozen_samples: int = span(2, 100_000, "samples", default=100)
+    calibration_file: str | None = None
+    ambient_kpa: float = span(50.0, 120.0, "kPa", default=101.325)
+
+
+@dataclass(frozen=True)
+class LimitsConfig:
+    """Hard pressure limits (kPa abs): set-points are clamped into them, readings beyond trip."""
+
+    min_kpa: float = span(0.0, 500.0, "kPa", default=40.0)
+    max_kpa: float = span(0.0, 500.0, "kPa", default=210.0)
+
+
+# ---------------------------------------------------------------------------------- control
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    rate_hz: float = span(1.0, 500.0, "Hz", default=50.0)
+    deadband_kpa: float = span(0.0, 50.0, "kPa", default=1.5)
+    min_dwell_ms: float = span(0.0, 1_000.0, "ms", default=20.0)
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    stale_hold_ms: float = span(1.0, 60_000.0, "ms", default=60.0)
+    stale_safe_s: float = span(0.01, 3_600.0, "s", default=2.0)
+    overrun_streak: int = span(1, 10_000, "ticks", default=5)
+    bus_error_ticks: int = span(1, 1_000, "ticks", default=2)
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    bind: str = "0.0.0.0"
+    port: int = span(1, 65_535, "port", default=5005)
+    allow: tuple[str, ...] = ()
+    key_file: str | None = None
+    telemetry: tuple[str, ...] = ()
+    workspace_radius_mm: float = span(1.0, 1_000.0, "mm", default=130.0)
+
+
+@dataclass(frozen=True)
+class MountConfig:
+    """Tail mounting on the quadruped (paper §V.A), mm in the torso frame at the COM."""
+
+    com_to_root_mm: tuple[float, ...] = (-300.0, 0.0, 0.0)
+    root_to_tip_mm: tuple[float, ...] = (-240.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class PPCConfig:
+    models_dir: str | None = None
+    mode: str = choice("ik-only", "ppc", "ppc-ikp", "linear", "linear-ahead", default="ppc")
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    enabled: bool = False
+    dir: str = "/var/lib/tailctl/recordings"
+    chunk_s: float = span(0.05, 60.0, "s", default=1.0)
+
+
+@dataclass(frozen=True)
+class LoggingConfig:
+    level: str = choice("debug", "info", "warning", "error", default="info")
+    format: str = choice("json", "console", default="json")
+
+
+@dataclass(frozen=True)
+class Config:
+    hardware: HardwareConfig = field(default_factory=HardwareConfig)
+    i2c: I2CConfig = field(default_factory=I2CConfig)
+    valves: ValvesConfig = field(default_factory=ValvesConfig)
+    adc: ADCConfig = field(default_factory=ADCConfig)
+    sensors: SensorsConfig = field(default_factory=SensorsConfig)
+    limits: LimitsConfig = field(default_factory=LimitsConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    net: NetConfig = field(default_factory=NetConfig)
+    mount: MountConfig = field(default_factory=MountConfig)
+    ppc: PPCConfig = field(default_factory=PPCConfig)
+    recorder: RecorderConfig = field(default_factory=RecorderConfig)
+    logging: LoggingConfig = field(default_factory=LoggingConfig)
+    # Where the file came from, so relative paths in it resolve beside it.
+    source: str | None = field(default=None, metadata={"internal": True})
+
+    def resolve(self, path: str) -> Path:
+        """A path from the config, relative to the config file's folder."""
+        p = Path(path).expanduser()
+        if p.is_absolute() or self.source is None:
+            return p
+        return Path(self.source).parent / p
+
+
+# ----------------------------------------------------------------------------------- loader
+
+
+def _describe(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def _convert(tp: Any, value: Any, path: str) -> Any:
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None:
+            return None
+        return _convert(args[0], value, path)
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(path, f"expected a list, got {_describe(value)}")
+        (item_tp, _ellipsis) = typing.get_args(tp)
+        return tuple(_convert(item_tp, v, f"{path}[{i}]") for i, v in enumerate(value))
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(path, f"expected a mapping, got {_describe(value)}")
+        return _build(tp, value, path)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(path, f"expected true or false, got {_describe(value)}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(path, f"expected an integer, got {_describe(value)}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(path, f"expected a number, got {_describe(value)}")
+        if not math.isfinite(value):
+            raise ConfigError(path, f"expected a finite number, got {_describe(value)}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(path, f"expected a string, got {_describe(value)}")
+        return value
+    raise ConfigError(path, f"unsupported type {_type_name(tp)}")  # pragma: no cover
+
+
+def _check_field(f: dataclasses.Field[Any], value: Any, path: str) -> None:
+    if "span" in f.metadata and value is not None:
+        lo, hi = f.metadata["span"]
+        if not lo <= value <= hi:
+            unit = f.metadata.get("unit") or "value"
+            shown = f"{value:#04x}" if unit == "address" else f"{value:g}"
+            bounds = f"{lo:#04x}..{hi:#04x}" if unit == "address" else f"{lo:g}..{hi:g}"
+            raise ConfigError(path, f"{unit} {shown} out of range {bounds}")
+    if "choices" in f.metadata and value not in f.metadata["choices"]:
+        allowed = ", ".join(str(c) for c in f.metadata["choices"])
+        raise ConfigError(path, f"{_describe(value)} is not one of: {allowed}")
+
+
+def _build(cls: type[T], data: dict[str, Any], path: str) -> T:
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if not f.metadata.get("internal")}  # type: ignore[arg-type]
+    for key in data:
+        if key not in fields:
+            where = f"{path}.{key}" if path else str(key)
+            valid = ", ".join(fields)
+            raise ConfigError(where, f"unknown key (valid keys here: {valid})")
+    kwargs: dict[str, Any] = {}
+    for name, f in fields.items():
+        if name not in data:
+            continue
+        where = f"{path}.{name}" if path else name
+        value = _convert(hints[name], data[name], where)
+        _check_field(f, value, where)
+        kwargs[name] = value
+    return cls(**kwargs)
+
+
+def _validate(cfg: Config) -> None:
+    v = cfg.valves
+    if len(v.map) != N_CHANNELS:
+        raise ConfigError("valves.map", f"needs {N_CHANNELS} channels, got {len(v.map)}")
+    used: dict[tuple[int, int], str] = {}
+    convst = cfg.adc.convst
+    for role in ("convst", "busy", "reset"):
+        line: LineConfig = getattr(cfg.adc, role)
+        if line.backend == "expander":
+            used[(line.address, line.pin)] = f"adc.{role}"
+    for k, pins in enumerate(v.map):
+        for role, address in (("inflate", v.inflate_address), ("deflate", v.deflate_address)):
+            pin = getattr(pins, role)
+            where = f"valves.map[{k}].{role}"
+            other = used.get((address, pin))
+            if other is not None:
+                raise ConfigError(where, f"pin {pin} of expander {address:#04x} is already {other}")
+            used[(address, pin)] = where
+    if convst.backend == "none" and cfg.adc.busy.backend != "none":
+        raise ConfigError("adc.busy", "a BUSY line needs a CONVST line to start conversions")
+    s = cfg.sensors
+    if len(s.map) != N_CHANNELS:
+        raise ConfigError("sensors.map", f"needs {N_CHANNELS} channels, got {len(s.map)}")
+    seen: dict[tuple[int, int], int] = {}
+    for k, ch in enumerate(s.map):
+        where = f"sensors.map[{k}]"
+        if ch.device >= len(cfg.adc.devices):
+            raise ConfigError(
+                f"{where}.device", f"device {ch.device} but adc.devices has {len(cfg.adc.devices)}"
+            )
+        if (ch.device, ch.channel) in seen:
+            raise ConfigError(
+                where,
+                f"device {ch.device} channel {ch.channel} is already sensors.map"
+                f"[{seen[(ch.device, ch.channel)]}]",
+            )
+        seen[(ch.device, ch.channel)] = k
+    if cfg.limits.min_kpa >= cfg.limits.max_kpa:
+        raise ConfigError(
+            "limits", f"min_kpa {cfg.limits.min_kpa:g} must be below max_kpa {cfg.limits.max_kpa:g}"
+        )
+    if len(cfg.mount.com_to_root_mm) != 3 or len(cfg.mount.root_to_tip_mm) != 3:
+        raise ConfigError("mount", "com_to_root_mm and root_to_tip_mm are [x, y, z] in mm")
+
+
+def from_dict(data: dict[str, Any] | None, source: str | None = None) -> Config:
+    """Build and validate a Config from parsed YAML (``None`` = all defaults)."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError("", f"the top level must be a mapping, got {_describe(data)}")
+    cfg = _build(Config, data, "")
+    cfg = dataclasses.replace(cfg, source=source)
+    _validate(cfg)
+    return cfg
+
+
+def load(path: str | Path | None) -> Config:
+    """Read a YAML config file; ``None`` gives the embedded defaults."""
+    if path is None:
+        return from_dict(None)
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise ConfigError("", f"cannot read config {p}: {exc.strerror}") from exc
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise ConfigError("", f"{p}: not valid YAML{where}") from exc
+    return from_dict(data, source=str(p))
+
+
+def to_dict(cfg: Config) -> dict[str, Any]:
+    """The config as plain data that `from_dict` accepts back unchanged."""
+
+    def plain(value: Any) -> Any:
+        if dataclasses.is_dataclass(value):
+            return {
+                f.name: plain(getattr(value, f.name))
+                for f in dataclasses.fields(value)
+                if not f.metadata.get("internal")
+            }
+        if isinstance(value, tuple):
+            return [plain(v) for v in value]
+        return value
+
+    return plain(cfg)
+
+
+def dump(cfg: Config) -> str:
+    return yaml.safe_dump(to_dict(cfg), sort_keys=False, default_flow_style=None)
+
+
+def with_backend(cfg: Config, backend: str) -> Config:
+    return dataclasses.replace(cfg, hardware=dataclasses.replace(cfg.hardware, backend=backend))
