@@ -1,0 +1,210 @@
+"""Model metadata: the `<name>.json` that travels with every exported network (DESIGN §5).
+
+This module is the contract between the training pipeline (`tailctl.learn`) and the runtime
+(`tailctl.ppc`): it is plain JSON + numpy, no torch, so the runtime may read it on the Pi.
+
+Files per network ``<name>`` in a models directory::
+
+    <name>.onnx        streaming form: one tick per run()
+    <name>.seq.onnx    full-sequence form: any number of ticks per run() (batch use, eval)
+    <name>.json        this metadata
+
+Names: ``fk`` (pressures → tip), ``ik`` (tip → pressures), ``ikp`` (tip 10 ticks ahead →
+pressures), ``pcomp`` (tip error → pressure correction), ``ik_gru`` (IK with a GRU cell).
+
+ONNX graphs (opset in ``onnx.opset``), all float32, batch 1:
+
+* streaming, LSTM: inputs ``x[1,1,F]``, ``h0[1,1,H]``, ``c0[1,1,H]`` → outputs ``y[1,1,O]``,
+  ``h1[1,1,H]``, ``c1[1,1,H]``; feed ``h1``/``c1`` back as the next tick's ``h0``/``c0``.
+* streaming, GRU: inputs ``x``, ``h0`` → outputs ``y``, ``h1`` (no cell state).
+* sequence: the same names, but ``x[1,T,F]`` and ``y[1,T,O]`` with T dynamic; ``h1``/``c1``
+  are the state after the last step, so a sequence run can be continued by streaming.
+* The state starts at zeros (``state.initial == "zeros"``), after a reset too.
+* Physical units in and out: normalisation is **inside the graph** (``normalisation.in_graph``
+  is true); the runtime must not apply it again. The mean/std are given so a runtime or a
+  test can check a graph against its metadata.
+
+JSON keys (``format == "tailctl-model/1"``)::
+
+    format          "tailctl-model/1"
+    name            "fk" | "ik" | "ikp" | "pcomp" | "ik_gru"
+    role            what the net maps, one line of prose
+    architecture    {"cell": "lstm"|"gru", "hidden": H, "fc1": N, "dropout": 0.5, "layers": 1}
+    inputs          list of feature names in order, length F, e.g. FK ["p0_kpa", …, "p9_kpa"]
+                    (kPa abs, channel k), IK/IKP ["y_mm", "z_mm"], P-comp ["ey_mm", "ez_mm"]
+                    (target minus FK estimate)
+    outputs         list of output names in order, length O: FK ["y_mm", "z_mm"], IK/IKP
+                    ["p0_kpa", …, "p9_kpa"], P-comp ["dp0_kpa", …, "dp9_kpa"]
+    onnx            {"stream": "<name>.onnx", "sequence": "<name>.seq.onnx", "opset": int,
+                     "stream_inputs": ["x","h0","c0"], "stream_outputs": ["y","h1","c1"],
+                     "sha256": {"<file>": hex digest}}   (GRU: no c0/c1)
+    state           {"initial": "zeros", "shape": [1, 1, H]}
+    normalisation   {"in_graph": true, "input_mean": [F], "input_std": [F],
+                     "output_mean": [O], "output_std": [O]}
+    sample_period_s 0.02 (one tick; the net was trained at this rate)
+    lookahead       ticks: 0 for fk/ik/pcomp/ik_gru; 10 for ikp, meaning at tick i the input
+                    is the target for tick i + 10 and the output is the set-point for tick i
+                    (trained on the prediction data set: P_i paired with T_{i+10})
+    data            {"fingerprint": "sha256:…", "train_sets": [...], "test_sets": [...],
+                     "source": free text (e.g. "twin, domain-randomised")}
+    train_rmse      FK {"y_mm", "z_mm"}; IK/IKP/ik_gru/P-comp {"kpa"} (streaming evaluation)
+    test_rmse       same keys, mean over the test sets
+    test_rmse_sets  list of per-test-set dicts with the same keys
+    command         the exact command line that produced the files
+    created         ISO-8601 UTC; tailctl_version; torch_version
+
+`ModelMetadata` below reads and validates this format; `feature_names` gives the standard
+names so every producer and consumer spells them alike.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FORMAT = "tailctl-model/1"
+N_CHANNELS = 10
+SAMPLE_PERIOD_S = 0.02
+IKP_LOOKAHEAD = 10
+NAMES = ("fk", "ik", "ikp", "pcomp", "ik_gru")
+
+
+class MetadataError(ValueError):
+    """A model metadata file that is missing, malformed or inconsistent; names the file."""
+
+
+def pressure_names(prefix: str = "p") -> list[str]:
+    return [f"{prefix}{k}_kpa" for k in range(N_CHANNELS)]
+
+
+def feature_names(name: str) -> tuple[list[str], list[str]]:
+    """(input names, output names) of a standard network."""
+    tip = ["y_mm", "z_mm"]
+    table = {
+        "fk": (pressure_names(), tip),
+        "ik": (tip, pressure_names()),
+        "ikp": (tip, pressure_names()),
+        "ik_gru": (tip, pressure_names()),
+        "pcomp": (["ey_mm", "ez_mm"], pressure_names("dp")),
+    }
+    if name not in table:
+        raise MetadataError(f"unknown network name {name!r} (expected one of {NAMES})")
+    return table[name]
+
+
+def rmse_keys(name: str) -> tuple[str, ...]:
+    return ("y_mm", "z_mm") if name == "fk" else ("kpa",)
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+@dataclass(frozen=True)
+class ModelMetadata:
+    name: str
+    role: str
+    architecture: dict[str, Any]
+    inputs: list[str]
+    outputs: list[str]
+    onnx: dict[str, Any]
+    state: dict[str, Any]
+    normalisation: dict[str, Any]
+    sample_period_s: float
+    lookahead: int
+    data: dict[str, Any]
+    train_rmse: dict[str, float]
+    test_rmse: dict[str, float]
+    test_rmse_sets: list[dict[str, float]]
+    command: str
+    created: str
+    tailctl_version: str
+    torch_version: str
+    format: str = field(default=FORMAT)
+
+    @property
+    def cell(self) -> str:
+        return str(self.architecture["cell"])
+
+    @property
+    def hidden(self) -> int:
+        return int(self.architecture["hidden"])
+
+    def norm(self, key: str) -> np.ndarray:
+        return np.asarray(self.normalisation[key], dtype=np.float64)
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), indent=2)
+
+    def write(self, directory: Path) -> Path:
+        path = Path(directory) / f"{self.name}.json"
+        path.write_text(self.to_json() + "\n")
+        return path
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], where: str = "<metadata>") -> ModelMetadata:
+        if d.get("format") != FORMAT:
+            raise MetadataError(f"{where}: format is {d.get('format')!r}, expected {FORMAT!r}")
+        names = {f for f in cls.__dataclass_fields__}
+        missing = sorted(names - d.keys())
+        if missing:
+            raise MetadataError(f"{where}: missing keys {missing}")
+        meta = cls(**{k: d[k] for k in names})
+        meta.validate(where)
+        return meta
+
+    @classmethod
+    def read(cls, path: str | Path) -> ModelMetadata:
+        p = Path(path)
+        try:
+            d = json.loads(p.read_text())
+        except (OSError, ValueError) as exc:
+            raise MetadataError(f"{p}: {exc}") from exc
+        if not isinstance(d, dict):
+            raise MetadataError(f"{p}: top level is not an object")
+        return cls.from_dict(d, str(p))
+
+    def validate(self, where: str = "<metadata>") -> None:
+        """Internal consistency (names, sizes, normalisation lengths); not the ONNX graph."""
+        if self.name not in NAMES:
+            raise MetadataError(f"{where}: name {self.name!r} not one of {NAMES}")
+        if self.cell not in ("lstm", "gru"):
+            raise MetadataError(f"{where}: architecture.cell {self.cell!r} not lstm|gru")
+        n_in, n_out = len(self.inputs), len(self.outputs)
+        for key, n in (("input_mean", n_in), ("input_std", n_in),
+                       ("output_mean", n_out), ("output_std", n_out)):
+            values = self.normalisation.get(key)
+            if not isinstance(values, list) or len(values) != n:
+                raise MetadataError(f"{where}: normalisation.{key} must list {n} numbers")
+            if key.endswith("std") and min(values) <= 0:
+                raise MetadataError(f"{where}: normalisation.{key} has a non-positive entry")
+        if self.state.get("shape") != [1, 1, self.hidden]:
+            raise MetadataError(f"{where}: state.shape must be [1, 1, {self.hidden}]")
+        expected_lookahead = IKP_LOOKAHEAD if self.name == "ikp" else 0
+        if self.lookahead != expected_lookahead:
+            raise MetadataError(f"{where}: lookahead of {self.name} must be {expected_lookahead}")
+        state_names = ["h0", "c0"] if self.cell == "lstm" else ["h0"]
+        if self.onnx.get("stream_inputs") != ["x", *state_names]:
+            raise MetadataError(f"{where}: onnx.stream_inputs must be {['x', *state_names]}")
+        for key in rmse_keys(self.name):
+            if key not in self.test_rmse:
+                raise MetadataError(f"{where}: test_rmse lacks {key!r}")
+
+    def check_files(self, directory: str | Path) -> None:
+        """Both ONNX files exist and match the digests recorded at export."""
+        for key in ("stream", "sequence"):
+            path = Path(directory) / self.onnx[key]
+            if not path.is_file():
+                raise MetadataError(f"{path}: missing (listed in {self.name}.json)")
+            want = self.onnx.get("sha256", {}).get(self.onnx[key])
+            if want is not None and sha256_file(path) != want:
+                raise MetadataError(f"{path}: sha256 differs from {self.name}.json")
