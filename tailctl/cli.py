@@ -13,7 +13,7 @@ import sys
 from collections.abc import Sequence
 
 from tailctl import __version__
-from tailctl.config import ConfigError, Config, load, with_backend
+from tailctl.config import Config, ConfigError, load, with_backend
 from tailctl.hal.bus import HardwareError
 
 EXIT_OK, EXIT_FAULT, EXIT_USAGE = 0, 1, 2

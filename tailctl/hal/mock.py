@@ -19,7 +19,9 @@ Clock = Callable[[], float]
 
 
 def _nack(bus_number: int, address: int) -> OSError:
-    return OSError(errno.EREMOTEIO, os.strerror(errno.EREMOTEIO), f"i2c-{bus_number}@{address:#04x}")
+    return OSError(
+        errno.EREMOTEIO, os.strerror(errno.EREMOTEIO), f"i2c-{bus_number}@{address:#04x}"
+    )
 
 
 @dataclass
@@ -54,6 +56,8 @@ class MockPCF8575:
         self.address = address
         self.latch = 0xFFFF
         self.external_low = 0x0000
+        # Pins driven from outside (an ADC's BUSY output): pin → level now.
+        self.drivers: dict[int, Callable[[], bool]] = {}
         self.history: list[tuple[float, int]] = []
         self.on_change: list[Callable[[int, int], None]] = []
         self._clock = clock
@@ -79,7 +83,12 @@ class MockPCF8575:
                 callback(old, word)
 
     def pin_levels(self) -> int:
-        return self.latch & ~self.external_low & 0xFFFF
+        levels = self.latch & ~self.external_low & 0xFFFF
+        for pin, level in self.drivers.items():
+            # A quasi-bidirectional pin latched high is only a weak pull-up: a driver wins.
+            if self.latch >> pin & 1 and not level():
+                levels &= ~(1 << pin)
+        return levels
 
     def transmit(self, length: int) -> bytes:
         levels = self.pin_levels()
@@ -206,7 +215,9 @@ class MockSPIBus:
             raise OSError(errno.EBADF, "bus closed")
         failure = self.faults.check()
         if failure is not None:
-            raise OSError(failure, os.strerror(failure), f"spidev{self.bus_number}.{self.chip_select}")
+            raise OSError(
+                failure, os.strerror(failure), f"spidev{self.bus_number}.{self.chip_select}"
+            )
         self.transfers.append((self.clock(), bytes(data)))
         if self.chip is None:
             # Nothing drives MISO: the line floats high.
@@ -215,3 +226,27 @@ class MockSPIBus:
 
     def close(self) -> None:
         self.closed = True
+
+
+class MockLine:
+    """A GPIO line of the Pi (gpiod backend) wired to emulated chips."""
+
+    def __init__(
+        self, on_rising: Callable[[], None] | None = None, source: Callable[[], bool] | None = None
+    ) -> None:
+        self.level = False
+        self.history: list[bool] = []
+        self._on_rising = on_rising
+        self._source = source
+
+    def set(self, high: bool) -> None:
+        if high and not self.level and self._on_rising is not None:
+            self._on_rising()
+        self.level = high
+        self.history.append(high)
+
+    def get(self) -> bool:
+        return self._source() if self._source is not None else self.level
+
+    def close(self) -> None:
+        pass

@@ -1,0 +1,115 @@
+"""Honeywell SSC pressure sensors: volts → kPa, zero calibration, fault detection.
+
+Ratiometric transfer function: Vout = Vs · (0.8 · P / P_fs + 0.10). Outside a band of the
+supply (default 5–95 % of Vs) the reading is a wiring or sensor fault, not a pressure; a
+channel whose code does not move for many samples is frozen (a dead ADC or a stuck line).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from tailctl.config import N_CHANNELS, SensorsConfig
+
+CALIBRATION_TOLERANCE_KPA = 10.0
+
+
+def ssc_volts(kpa: np.ndarray | float, supply_v: float = 5.0, full_scale_kpa: float = 413.685):
+    return supply_v * (0.8 * np.asarray(kpa) / full_scale_kpa + 0.10)
+
+
+def ssc_kpa(volts: np.ndarray | float, supply_v: float = 5.0, full_scale_kpa: float = 413.685):
+    return (np.asarray(volts) / supply_v - 0.10) * full_scale_kpa / 0.8
+
+
+@dataclass(frozen=True)
+class PressureReading:
+    kpa: np.ndarray
+    volts: np.ndarray
+    faults: tuple[str, ...]
+
+
+class CalibrationError(ValueError):
+    """A calibration that would hide a fault instead of removing an offset."""
+
+
+def load_offsets(path: Path) -> np.ndarray:
+    try:
+        data = json.loads(path.read_text())
+        offsets = np.asarray(data["offsets_kpa"], dtype=np.float64)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise CalibrationError(f"calibration file {path}: unreadable ({exc})") from exc
+    if offsets.shape != (N_CHANNELS,) or not np.all(np.isfinite(offsets)):
+        raise CalibrationError(f"calibration file {path}: offsets_kpa must be {N_CHANNELS} numbers")
+    return offsets
+
+
+def zero_offsets(mean_kpa: np.ndarray, ambient_kpa: float) -> np.ndarray:
+    """Offsets that make each channel read ambient; refuses a channel too far off to trust."""
+    offsets = np.asarray(mean_kpa, dtype=np.float64) - ambient_kpa
+    bad = [k for k, off in enumerate(offsets) if abs(off) > CALIBRATION_TOLERANCE_KPA]
+    if bad:
+        detail = ", ".join(f"channel {k} reads {mean_kpa[k]:.1f} kPa" for k in bad)
+        raise CalibrationError(
+            f"refusing to calibrate: {detail}; ambient is {ambient_kpa:.1f} kPa "
+            f"(tolerance ±{CALIBRATION_TOLERANCE_KPA:g} kPa) — vent the chambers or check the wiring"
+        )
+    return offsets
+
+
+def write_offsets(path: Path, offsets: np.ndarray, ambient_kpa: float) -> None:
+    """Atomically replace the calibration file (a crash leaves the old one intact)."""
+    payload = {
+        "offsets_kpa": [round(float(o), 4) for o in offsets],
+        "ambient_kpa": ambient_kpa,
+        "written": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name, dir=path.parent)
+    with os.fdopen(fd, "w") as fh:
+        json.dump(payload, fh, indent=2)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+class PressureSensor:
+    """The 10 channel sensors, as wired by `sensors.map` onto the ADC devices."""
+
+    def __init__(self, cfg: SensorsConfig, offsets_kpa: np.ndarray | None = None) -> None:
+        self.cfg = cfg
+        self.offsets = np.zeros(N_CHANNELS) if offsets_kpa is None else np.asarray(offsets_kpa)
+        self._device = np.array([c.device for c in cfg.map])
+        self._channel = np.array([c.channel for c in cfg.map])
+        self._low = cfg.fault_low * cfg.supply_v
+        self._high = cfg.fault_high * cfg.supply_v
+        self._last = np.full(N_CHANNELS, np.nan)
+        self._repeats = np.zeros(N_CHANNELS, dtype=np.int64)
+
+    def channel_volts(self, volts_by_device: np.ndarray) -> np.ndarray:
+        return volts_by_device[self._device, self._channel]
+
+    def convert(self, volts_by_device: np.ndarray) -> PressureReading:
+        volts = self.channel_volts(volts_by_device)
+        kpa = ssc_kpa(volts, self.cfg.supply_v, self.cfg.full_scale_kpa) - self.offsets
+        same = volts == self._last
+        self._repeats = np.where(same, self._repeats + 1, 0)
+        self._last = volts
+        faults: list[str] = []
+        for k in np.flatnonzero((volts < self._low) | (volts > self._high)):
+            faults.append(
+                f"sensor {k} out of range: {volts[k]:.3f} V "
+                f"(valid {self._low:.2f}..{self._high:.2f} V)"
+            )
+        for k in np.flatnonzero(self._repeats >= self.cfg.frozen_samples - 1):
+            faults.append(
+                f"sensor {k} frozen at {volts[k]:.4f} V for {self._repeats[k] + 1} samples"
+            )
+        return PressureReading(kpa=kpa, volts=volts, faults=tuple(faults))
