@@ -1,1 +1,1 @@
-"""commands layer."""
+"""CLI verb groups; each module exposes ``register(subparsers, common)``."""
