@@ -9,6 +9,7 @@ and out-of-range values raise `ConfigError` with the path (``valves.map[3].infla
 from __future__ import annotations
 
 import dataclasses
+import ipaddress
 import math
 import types
 import typing
@@ -167,12 +168,28 @@ class SafetyConfig:
 
 @dataclass(frozen=True)
 class NetConfig:
+    """UDP server (DESIGN §4) and the target buffer it feeds; see `tailctl.net.gate`."""
+
     bind: str = "0.0.0.0"
-    port: int = span(1, 65_535, "port", default=5005)
+    # 0 = any free port (tests); the bound port is then `NetServer.address`.
+    port: int = span(0, 65_535, "port", default=5005)
+    # Source addresses or networks ("10.0.0.7", "10.0.0.0/24"); empty = anyone.
     allow: tuple[str, ...] = ()
+    # With a key, every datagram needs a valid HMAC tag (the file's bytes, whitespace-stripped).
     key_file: str | None = None
+    # Telemetry subscribers "host:port"; SUBSCRIBE datagrams add more for subscription_s.
     telemetry: tuple[str, ...] = ()
+    subscription_s: float = span(1.0, 3_600.0, "s", default=10.0)
+    max_subscribers: int = span(0, 64, "subscribers", default=8)
     workspace_radius_mm: float = span(1.0, 1_000.0, "mm", default=130.0)
+    torso_limit_deg: float = span(1.0, 90.0, "deg", default=30.0)
+    # Per-sender seq state is forgotten after this much silence (a restarted sender may reuse
+    # its port with a fresh seq); with a key, stamps older than replay_window_ms behind the
+    # newest from the same host are replays whatever the port.
+    sender_timeout_s: float = span(0.1, 3_600.0, "s", default=5.0)
+    replay_window_ms: float = span(10.0, 60_000.0, "ms", default=1_000.0)
+    # Target history kept for PPC (paper: 100 samples).
+    history_samples: int = span(100, 100_000, "samples", default=100)
 
 
 @dataclass(frozen=True)
@@ -181,6 +198,8 @@ class MountConfig:
 
     com_to_root_mm: tuple[float, ...] = (-300.0, 0.0, 0.0)
     root_to_tip_mm: tuple[float, ...] = (-240.0, 0.0, 0.0)
+    # Tail-base Y along the torso's +Y (left) by default; true if the tail's Y points right.
+    mirror_y: bool = False
 
 
 @dataclass(frozen=True)
@@ -352,6 +371,20 @@ def _validate(cfg: Config) -> None:
         )
     if len(cfg.mount.com_to_root_mm) != 3 or len(cfg.mount.root_to_tip_mm) != 3:
         raise ConfigError("mount", "com_to_root_mm and root_to_tip_mm are [x, y, z] in mm")
+    _validate_net(cfg.net)
+
+
+def _validate_net(net: NetConfig) -> None:
+    for i, entry in enumerate(net.allow):
+        try:
+            ipaddress.ip_network(entry, strict=False)
+        except ValueError:
+            where = f"net.allow[{i}]"
+            raise ConfigError(where, f"{entry!r} is not an address or network") from None
+    for i, entry in enumerate(net.telemetry):
+        host, _, port = entry.rpartition(":")
+        if not host or not port.isdigit() or not 1 <= int(port) <= 65_535:
+            raise ConfigError(f"net.telemetry[{i}]", f"{entry!r} is not host:port")
 
 
 def from_dict(data: dict[str, Any] | None, source: str | None = None) -> Config:
