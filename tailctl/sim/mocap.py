@@ -1,0 +1,66 @@
+"""The twin's motion-capture system: frames at a fixed rate, noisy, delivered late.
+
+A camera system samples the tip at its frame rate, adds marker noise and hands each frame to
+its listeners a latency later, stamped with the capture time (as a mocap SDK does). The
+stream is driven by the twin's clock, so in lock-step runs it is as deterministic as the rest.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+MocapCallback = Callable[[float, float, float], None]
+
+
+@dataclass(frozen=True)
+class MocapFrame:
+    t: float  # capture time, twin seconds
+    y_mm: float
+    z_mm: float
+
+
+class MocapStream:
+    """Schedules captures and deliveries; the twin feeds it true tip positions."""
+
+    def __init__(self, rate_hz: float, noise_mm: float, latency_s: float, rng: np.random.Generator):
+        if rate_hz <= 0 or noise_mm < 0 or latency_s < 0:
+            raise ValueError("mocap needs rate > 0, noise ≥ 0, latency ≥ 0")
+        self.period = 1.0 / rate_hz
+        self.noise_mm = noise_mm
+        self.latency_s = latency_s
+        self.rng = rng
+        self.captured = 0
+        self.pending: deque[MocapFrame] = deque()
+        self.listeners: list[MocapCallback] = []
+
+    def next_event(self) -> float:
+        """Twin time of the next capture or delivery."""
+        capture = self.captured * self.period
+        if self.pending:
+            return min(capture, self.pending[0].t + self.latency_s)
+        return capture
+
+    def advance(self, now: float, tip_yz_mm: np.ndarray) -> None:
+        """Capture if a frame is due at ``now``, then deliver every frame whose latency is over."""
+        if now + 1e-9 >= self.captured * self.period:
+            noise = self.rng.normal(0.0, self.noise_mm, 2) if self.noise_mm else np.zeros(2)
+            y, z = tip_yz_mm + noise
+            self.pending.append(MocapFrame(self.captured * self.period, float(y), float(z)))
+            self.captured += 1
+        while self.pending and now + 1e-9 >= self.pending[0].t + self.latency_s:
+            frame = self.pending.popleft()
+            for listener in self.listeners:
+                listener(frame.t, frame.y_mm, frame.z_mm)
+
+    def state(self) -> tuple[int, tuple[MocapFrame, ...], dict]:
+        return self.captured, tuple(self.pending), self.rng.bit_generator.state
+
+    def restore(self, state: tuple[int, tuple[MocapFrame, ...], dict]) -> None:
+        captured, pending, rng_state = state
+        self.captured = captured
+        self.pending = deque(pending)
+        self.rng.bit_generator.state = rng_state

@@ -1,0 +1,38 @@
+"""`SimRig`: the mock buses, the twin behind them and the real drivers in front, in one object.
+
+What a test, the daemon's ``--sim`` mode or a data-generation run needs: the same `Hardware`
+that the Pi opens, talking byte-accurately to emulated chips whose other side is the twin.
+"""
+
+from __future__ import annotations
+
+from types import TracebackType
+
+from tailctl.config import Config, with_backend
+from tailctl.hal.rig import Hardware, MockBuses, mock_buses, open_hardware
+from tailctl.sim.params import TwinParams
+from tailctl.sim.twin import TailTwin
+
+
+class SimRig:
+    """``mock_buses(cfg)`` + `TailTwin` + ``open_hardware(cfg, mock=buses)`` (valves off)."""
+
+    def __init__(self, cfg: Config, params: TwinParams | None = None, seed: int = 0) -> None:
+        self.cfg = with_backend(cfg, "mock")
+        self.buses: MockBuses = mock_buses(self.cfg, seed=seed)
+        self.twin = TailTwin(self.cfg, self.buses, params=params, seed=seed)
+        self.hardware: Hardware = open_hardware(self.cfg, mock=self.buses)
+
+    def close(self) -> None:
+        self.hardware.close()
+
+    def __enter__(self) -> SimRig:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
