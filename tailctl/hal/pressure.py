@@ -59,7 +59,8 @@ def zero_offsets(mean_kpa: np.ndarray, ambient_kpa: float) -> np.ndarray:
         detail = ", ".join(f"channel {k} reads {mean_kpa[k]:.1f} kPa" for k in bad)
         raise CalibrationError(
             f"refusing to calibrate: {detail}; ambient is {ambient_kpa:.1f} kPa "
-            f"(tolerance ±{CALIBRATION_TOLERANCE_KPA:g} kPa) — vent the chambers or check the wiring"
+            f"(tolerance ±{CALIBRATION_TOLERANCE_KPA:g} kPa): vent the chambers or check the "
+            "wiring"
         )
     return offsets
 

@@ -68,9 +68,14 @@ def guard_states(
 
 
 class ValveBank:
-    """Drives the channel states onto the two expanders; `all_off()` first and last."""
+    """Drives the channel states onto the two expanders; `all_off()` first and last.
+
+    20 valves need both expanders (16 pins each), so inflate and deflate are separate chips.
+    """
 
     def __init__(self, inflate: PCF8575, deflate: PCF8575, cfg: ValvesConfig) -> None:
+        if inflate is deflate:
+            raise ValueError("inflate and deflate valves need two expanders")
         self.inflate = inflate
         self.deflate = deflate
         self.cfg = cfg
@@ -93,15 +98,8 @@ class ValveBank:
     def _apply(self, states: Sequence[ValveState]) -> None:
         inflating = [s is ValveState.INFLATE for s in states]
         deflating = [s is ValveState.DEFLATE for s in states]
-        if self.inflate is self.deflate:
-            mask = self._inflate_mask | self._deflate_mask
-            word = open_word(self.cfg, "inflate", inflating) | open_word(
-                self.cfg, "deflate", deflating
-            )
-            self.inflate.set_pins(mask, word)
-        else:
-            self.inflate.set_pins(self._inflate_mask, open_word(self.cfg, "inflate", inflating))
-            self.deflate.set_pins(self._deflate_mask, open_word(self.cfg, "deflate", deflating))
+        self.inflate.set_pins(self._inflate_mask, open_word(self.cfg, "inflate", inflating))
+        self.deflate.set_pins(self._deflate_mask, open_word(self.cfg, "deflate", deflating))
         self.writes += 1
 
     def write(self, states: Sequence[ValveState]) -> None:
@@ -135,11 +133,8 @@ class ValveBank:
     def all_off(self) -> None:
         """Every valve shut, on both expanders, even if one of them fails."""
         self.states = ALL_HOLD
-        shut: dict[int, tuple[PCF8575, int]] = {}
-        for chip, mask in ((self.inflate, self._inflate_mask), (self.deflate, self._deflate_mask)):
-            shut[id(chip)] = (chip, shut.get(id(chip), (chip, 0))[1] | mask)
         first_error: HardwareError | None = None
-        for chip, mask in shut.values():
+        for chip, mask in ((self.inflate, self._inflate_mask), (self.deflate, self._deflate_mask)):
             levels = mask if self.cfg.active_low else 0
             try:
                 chip.write_word((chip.shadow & ~mask) | levels)
