@@ -1,0 +1,191 @@
+"""The PPC pipeline the daemon runs each tick in TARGET mode: target(s) in, set-points out.
+
+Modes (paper §II.A, §V.B and two baselines):
+
+- ``ik-only``       P = IK(T)
+- ``ppc``           P = IK(T) + Pcomp(T − FK(IK(T)))
+- ``ppc-ikp``       the same with IKP, whose input is the target 10 ticks ahead
+- ``linear``        P = ridge map(T)
+- ``linear-ahead``  P = ridge map(T 10 ticks ahead)
+
+always clipped to the configured pressure limits. The recurrent state of every net is reset
+on `reset` (the daemon calls it on resume), on a mode change, and when the tick numbers
+passed to `step` are not consecutive (a gap in targets): a state built on a different
+trajectory would otherwise steer the first ticks after the gap.
+
+`estimate` runs a separate FK stream on the measured pressures: a live end-point estimate
+(a proprioceptive "virtual mocap") for telemetry.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tailctl.ppc.chain import Chain, FusedChain, SeparateChain, TickOutput
+from tailctl.ppc.linear import LinearMap, LinearMapError
+from tailctl.ppc.models import LoadedNet, ModelError, load_net
+from tailctl.ppc.stream import StreamingSession
+
+MODES = ("ik-only", "ppc", "ppc-ikp", "linear", "linear-ahead")
+#: Networks each mode needs (``ik`` may be swapped for ``ik_gru`` by the evaluation).
+NEEDS: dict[str, tuple[str, ...]] = {
+    "ik-only": ("ik",),
+    "ppc": ("ik", "fk", "pcomp"),
+    "ppc-ikp": ("ikp", "fk", "pcomp"),
+    "linear": (),
+    "linear-ahead": (),
+}
+NET_NAMES = ("ik", "ikp", "fk", "pcomp", "ik_gru")
+
+
+class PipelineError(Exception):
+    """A mode that cannot run (its models failed to load) or a non-finite result."""
+
+
+@dataclass
+class Models:
+    """What loaded from a models folder, and why the rest did not."""
+
+    directory: Path
+    nets: dict[str, LoadedNet] = field(default_factory=dict)
+    linear: LinearMap | None = None
+    errors: dict[str, str] = field(default_factory=dict)
+
+    def why_not(self, mode: str, ik: str = "ik") -> str | None:
+        """None if ``mode`` can run, else the reason (first failing model)."""
+        if mode not in MODES:
+            return f"unknown mode {mode!r} (modes: {', '.join(MODES)})"
+        if mode.startswith("linear"):
+            return None if self.linear is not None else self.errors.get("linear", "no linear map")
+        for name in _needs(mode, ik):
+            if name not in self.nets:
+                return self.errors.get(name, f"model {name} not loaded")
+        return None
+
+
+def _needs(mode: str, ik: str) -> tuple[str, ...]:
+    return tuple(ik if n == "ik" else n for n in NEEDS[mode])
+
+
+def load_models(directory: str | Path, names: tuple[str, ...] = NET_NAMES) -> Models:
+    """Load every net it can; failures are kept as reasons, not raised."""
+    models = Models(directory=Path(directory))
+    for name in names:
+        try:
+            models.nets[name] = load_net(models.directory, name)
+        except ModelError as exc:
+            models.errors[name] = str(exc)
+    try:
+        models.linear = LinearMap.read(models.directory)
+    except LinearMapError as exc:
+        models.errors["linear"] = str(exc)
+    return models
+
+
+class Pipeline:
+    """Set-points for one tick from the target now and the target ``lookahead`` ticks ahead."""
+
+    def __init__(
+        self,
+        models: Models,
+        mode: str,
+        min_kpa: float,
+        max_kpa: float,
+        fused: bool = True,
+        ik: str = "ik",
+    ) -> None:
+        self.models = models
+        self.min_kpa, self.max_kpa = float(min_kpa), float(max_kpa)
+        self.fused = fused
+        self.ik = ik
+        self._chains: dict[str, Chain] = {}
+        self._mode = ""
+        self._last_tick: int | None = None
+        fk = models.nets.get("fk")
+        self._estimator = (
+            StreamingSession(
+                fk.session, dict(zip(fk.state_inputs, fk.state_outputs, strict=True)),
+                dict.fromkeys(fk.state_inputs, fk.state_shape), ["y"],
+            )
+            if fk is not None
+            else None
+        )
+        self.set_mode(mode)
+
+    @property
+    def mode(self) -> str:
+        return self._mode
+
+    @property
+    def lookahead(self) -> int:
+        """Ticks ahead of now the ``ahead`` target of `step` must be."""
+        if self._mode == "ppc-ikp":
+            return int(self.models.nets["ikp"].meta.lookahead)
+        if self._mode == "linear-ahead":
+            assert self.models.linear is not None
+            return int(self.models.linear.lookahead)
+        return 0
+
+    def set_mode(self, mode: str) -> None:
+        """Switch mode (state reset); `PipelineError` with the reason if it cannot run."""
+        reason = self.models.why_not(mode, self.ik)
+        if reason is not None:
+            raise PipelineError(f"mode {mode} unavailable: {reason}")
+        if not mode.startswith("linear") and mode not in self._chains:
+            self._chains[mode] = self._build(mode)
+        self._mode = mode
+        self.reset()
+
+    def _build(self, mode: str) -> Chain:
+        nets = [self.models.nets[n] for n in _needs(mode, self.ik)]
+        ik, fk, pcomp = [*nets, None, None][:3]
+        kind = FusedChain if self.fused else SeparateChain
+        return kind(ik, fk, pcomp, self.min_kpa, self.max_kpa)
+
+    def reset(self) -> None:
+        chain = self._chains.get(self._mode)
+        if chain is not None:
+            chain.reset()
+        if self._estimator is not None:
+            self._estimator.reset()
+        self._last_tick = None
+
+    def step(self, tick: int, target: np.ndarray, ahead: np.ndarray) -> TickOutput:
+        """Set-points for ``tick``; ``ahead`` is the target for ``tick + lookahead``."""
+        target = np.asarray(target, dtype=np.float64)
+        ahead = np.asarray(ahead, dtype=np.float64)
+        if not (np.isfinite(target).all() and np.isfinite(ahead).all()):
+            # Checked before running: a NaN would also poison the recurrent state.
+            raise PipelineError(f"non-finite target at tick {tick}: {target}, ahead {ahead}")
+        if self._last_tick is not None and tick != self._last_tick + 1:
+            self.reset()
+        self._last_tick = tick
+        if self._mode.startswith("linear"):
+            assert self.models.linear is not None
+            src = ahead if self._mode == "linear-ahead" else target
+            p = self.models.linear.predict(src)
+            out = TickOutput(np.clip(p, self.min_kpa, self.max_kpa), p, np.full(2, np.nan))
+        else:
+            ik_in = ahead if self._mode == "ppc-ikp" else target
+            out = self._chains[self._mode].step(target, ik_in)
+        if not np.isfinite(out.p_cp).all():
+            raise PipelineError(f"mode {self._mode}: non-finite set-point at tick {tick}")
+        return out
+
+    def estimate(self, measured_kpa: np.ndarray) -> np.ndarray:
+        """FK of the measured pressures: the end-point estimate (NaN without an FK net)."""
+        if self._estimator is None:
+            return np.full(2, np.nan)
+        (y,) = self._estimator.step({"x": np.asarray(measured_kpa, np.float32).reshape(1, 1, -1)})
+        return y.reshape(-1).astype(np.float64)
+
+
+def open_pipeline(
+    directory: str | Path, mode: str, min_kpa: float, max_kpa: float, fused: bool = True
+) -> Pipeline:
+    """Load a models folder and start in ``mode``: `PipelineError` naming what is wrong."""
+    return Pipeline(load_models(directory), mode, min_kpa, max_kpa, fused=fused)
+

@@ -1,0 +1,183 @@
+"""The PPC pipeline: composition, modes, look-ahead, clipping, state resets, FK estimate."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from ppc_nets import export_set
+
+from tailctl.ppc.linear import fit_ridge
+from tailctl.ppc.pipeline import Pipeline, PipelineError, load_models
+from tailctl.ppc.stream import StreamingSession
+
+LO, HI = 40.0, 210.0
+
+
+@pytest.fixture(scope="module")
+def models_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    d = export_set(tmp_path_factory.mktemp("models"))
+    rng = np.random.default_rng(1)
+    t = rng.uniform(-80, 80, (200, 2))
+    p = 101 + t @ rng.normal(size=(2, 10)) * 0.3
+    fit_ridge(t, p, alpha=1e-3).write(d)
+    return d
+
+
+def _circle(n: int, phase: float = 0.0) -> np.ndarray:
+    k = np.arange(n) / 25 + phase
+    return np.stack((60 * np.cos(k), 60 * np.sin(k)), axis=1)
+
+
+def _net_stream(models, name: str) -> StreamingSession:  # type: ignore[no-untyped-def]
+    net = models.nets[name]
+    return StreamingSession(
+        net.session, dict(zip(net.state_inputs, net.state_outputs, strict=True)),
+        dict.fromkeys(net.state_inputs, net.state_shape), ["y"],
+    )
+
+
+def _run(p: Pipeline, traj: np.ndarray, start_tick: int = 0) -> np.ndarray:
+    la = p.lookahead
+    out = []
+    for i in range(len(traj) - la):
+        out.append(p.step(start_tick + i, traj[i], traj[i + la]).p_cp)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_ppc_is_ik_plus_pcomp_of_the_fk_error(models_dir: Path, fused: bool) -> None:
+    """P_cp = IK(T) + Pcomp(T − FK(IK(T))), each net streamed on its own: the paper's Fig. 2."""
+    models = load_models(models_dir)
+    p = Pipeline(models, "ppc", LO, HI, fused=fused)
+    ik, fk, pc = (_net_stream(models, n) for n in ("ik", "fk", "pcomp"))
+    for i, t in enumerate(_circle(40)):
+        x = t.astype(np.float32).reshape(1, 1, 2)
+        (p_md,) = ik.step({"x": x})
+        (t_md,) = fk.step({"x": p_md})
+        (dp,) = pc.step({"x": x - t_md})
+        out = p.step(i, t, t)
+        np.testing.assert_allclose(out.p_md, p_md.ravel(), atol=1e-4)
+        np.testing.assert_allclose(out.t_md, t_md.ravel(), atol=1e-4)
+        np.testing.assert_allclose(out.p_cp, np.clip((p_md + dp).ravel(), LO, HI), atol=1e-4)
+
+
+@pytest.mark.parametrize("mode", ["ik-only", "ppc", "ppc-ikp"])
+def test_fused_graph_equals_separate_sessions(models_dir: Path, mode: str) -> None:
+    models = load_models(models_dir)
+    traj = _circle(60)
+    a = _run(Pipeline(models, mode, LO, HI, fused=True), traj)
+    b = _run(Pipeline(models, mode, LO, HI, fused=False), traj)
+    np.testing.assert_allclose(a, b, atol=1e-4)
+
+
+def test_ppc_ikp_feeds_the_target_ten_ticks_ahead_to_ikp_only(models_dir: Path) -> None:
+    models = load_models(models_dir)
+    p = Pipeline(models, "ppc-ikp", LO, HI)
+    assert p.lookahead == 10
+    ikp, fk, pc = (_net_stream(models, n) for n in ("ikp", "fk", "pcomp"))
+    traj = _circle(50)
+    for i in range(40):
+        now = traj[i].astype(np.float32).reshape(1, 1, 2)
+        ahead = traj[i + 10].astype(np.float32).reshape(1, 1, 2)
+        (p_md,) = ikp.step({"x": ahead})
+        (t_md,) = fk.step({"x": p_md})
+        (dp,) = pc.step({"x": now - t_md})
+        out = p.step(i, traj[i], traj[i + 10])
+        np.testing.assert_allclose(out.p_cp, np.clip((p_md + dp).ravel(), LO, HI), atol=1e-4)
+
+
+def test_ik_only_and_the_gru_variant(models_dir: Path) -> None:
+    models = load_models(models_dir)
+    traj = _circle(20)
+    for ik_name in ("ik", "ik_gru"):
+        p = Pipeline(models, "ik-only", LO, HI, ik=ik_name)
+        s = _net_stream(models, ik_name)
+        for i, t in enumerate(traj):
+            (want,) = s.step({"x": t.astype(np.float32).reshape(1, 1, 2)})
+            out = p.step(i, t, t)
+            np.testing.assert_allclose(out.p_cp, np.clip(want.ravel(), LO, HI), atol=1e-4)
+            assert np.isnan(out.t_md).all()
+
+
+def test_setpoints_are_clipped_to_the_limits(models_dir: Path) -> None:
+    models = load_models(models_dir)
+    free = Pipeline(models, "ppc", -1e6, 1e6)
+    raw = _run(free, _circle(30))
+    lo, hi = np.percentile(raw, 30), np.percentile(raw, 70)
+    clipped = _run(Pipeline(models, "ppc", lo, hi), _circle(30))
+    assert clipped.min() >= lo - 1e-4 and clipped.max() <= hi + 1e-4
+    np.testing.assert_allclose(clipped, np.clip(raw, lo, hi), atol=1e-3)
+    assert (raw < lo).any() and (raw > hi).any()  # the clip had something to do
+
+
+def test_a_gap_in_ticks_resets_the_state(models_dir: Path) -> None:
+    models = load_models(models_dir)
+    traj = _circle(40)
+    p = Pipeline(models, "ppc", LO, HI)
+    _run(p, traj[:20])
+    after_gap = _run(p, traj[20:], start_tick=25)  # ticks 20..24 missing
+    fresh = _run(Pipeline(models, "ppc", LO, HI), traj[20:])
+    np.testing.assert_allclose(after_gap, fresh, atol=1e-5)
+    # Without a gap the state carries over and the outputs differ from a fresh start.
+    q = Pipeline(models, "ppc", LO, HI)
+    _run(q, traj[:20])
+    carried = _run(q, traj[20:], start_tick=20)
+    assert np.abs(carried - fresh).max() > 1e-3
+
+
+def test_reset_and_mode_change_restart_from_zero_state(models_dir: Path) -> None:
+    models = load_models(models_dir)
+    traj = _circle(30)
+    p = Pipeline(models, "ppc", LO, HI)
+    first = _run(p, traj)
+    p.reset()
+    np.testing.assert_allclose(_run(p, traj, start_tick=30), first, atol=1e-5)
+    p.set_mode("ik-only")
+    p.set_mode("ppc")
+    np.testing.assert_allclose(_run(p, traj, start_tick=60), first, atol=1e-5)
+
+
+def test_linear_modes_use_the_ridge_map(models_dir: Path) -> None:
+    models = load_models(models_dir)
+    assert models.linear is not None
+    traj = _circle(30)
+    p = Pipeline(models, "linear", LO, HI)
+    np.testing.assert_allclose(_run(p, traj), np.clip(models.linear.predict(traj), LO, HI))
+    p.set_mode("linear-ahead")
+    assert p.lookahead == 10
+    np.testing.assert_allclose(_run(p, traj), np.clip(models.linear.predict(traj[10:]), LO, HI))
+
+
+def test_unavailable_mode_is_refused_with_the_reason(models_dir: Path, tmp_path: Path) -> None:
+    d = Path(shutil.copytree(models_dir, tmp_path / "m"))
+    (d / "pcomp.onnx").unlink()
+    models = load_models(d)
+    assert "pcomp.onnx: ONNX file missing" in models.errors["pcomp"]
+    with pytest.raises(PipelineError, match=r"mode ppc unavailable: .*pcomp\.onnx"):
+        Pipeline(models, "ppc", LO, HI)
+    p = Pipeline(models, "ik-only", LO, HI)  # what does not need P-comp still runs
+    with pytest.raises(PipelineError, match="ppc-ikp unavailable"):
+        p.set_mode("ppc-ikp")
+    assert p.mode == "ik-only"
+    with pytest.raises(PipelineError, match="unknown mode"):
+        p.set_mode("magic")
+
+
+def test_fk_estimate_streams_the_measured_pressures(models_dir: Path) -> None:
+    models = load_models(models_dir)
+    p = Pipeline(models, "ppc", LO, HI)
+    fk = _net_stream(models, "fk")
+    rng = np.random.default_rng(3)
+    for _ in range(15):
+        kpa = rng.uniform(60, 140, 10)
+        (want,) = fk.step({"x": kpa.astype(np.float32).reshape(1, 1, 10)})
+        np.testing.assert_allclose(p.estimate(kpa), want.ravel(), atol=1e-5)
+
+
+def test_non_finite_target_is_an_error_not_a_setpoint(models_dir: Path) -> None:
+    p = Pipeline(load_models(models_dir), "ppc", LO, HI)
+    with pytest.raises(PipelineError, match="non-finite"):
+        p.step(0, np.array([np.nan, 0.0]), np.array([np.nan, 0.0]))
