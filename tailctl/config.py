@@ -66,17 +66,15 @@ class ChannelPins:
     deflate: int = span(0, 15, "pin", default=0)
 
 
-def _default_valve_map() -> tuple[ChannelPins, ...]:
-    return tuple(ChannelPins(inflate=k, deflate=k) for k in range(N_CHANNELS))
-
-
 @dataclass(frozen=True)
 class ValvesConfig:
     inflate_address: int = span(0x20, 0x27, "address", default=0x20)
     deflate_address: int = span(0x20, 0x27, "address", default=0x21)
     # Pin low = valve energised: power-on, brown-out and a dead Pi leave the valves shut.
     active_low: bool = True
-    map: tuple[ChannelPins, ...] = field(default_factory=_default_valve_map)
+    map: tuple[ChannelPins, ...] = field(
+        default_factory=lambda: tuple(ChannelPins(inflate=k, deflate=k) for k in range(N_CHANNELS))
+    )
 
 
 @dataclass(frozen=True)
@@ -122,13 +120,12 @@ class SensorChannel:
     channel: int = span(0, 7, "channel", default=0)
 
 
-def _default_sensor_map() -> tuple[SensorChannel, ...]:
-    return tuple(SensorChannel(device=k // 8, channel=k % 8) for k in range(N_CHANNELS))
-
-
 @dataclass(frozen=True)
 class SensorsConfig:
-    map: tuple[SensorChannel, ...] = field(default_factory=_default_sensor_map)
+    # Sensor k on ADC device k // 8, input k % 8.
+    map: tuple[SensorChannel, ...] = field(
+        default_factory=lambda: tuple(SensorChannel(k // 8, k % 8) for k in range(N_CHANNELS))
+    )
     supply_v: float = span(3.0, 5.5, "V", default=5.0)
     full_scale_kpa: float = span(1.0, 10_000.0, "kPa", default=413.685)
     # Outside [fault_low, fault_high]·Vs the SSC output means a wiring or sensor fault.

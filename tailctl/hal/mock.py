@@ -8,12 +8,15 @@ expanders' latches and drives the ADCs' input volts through the same objects.
 from __future__ import annotations
 
 import errno
+import math
 import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from tailctl.hal.imu import Attitude, angle_packet
 
 Clock = Callable[[], float]
 
@@ -250,3 +253,46 @@ class MockLine:
 
     def close(self) -> None:
         pass
+
+
+class MockSerialIMU:
+    """A WitMotion IMU on a serial port: angle packets at ``rate_hz`` from ``attitude()``."""
+
+    def __init__(
+        self,
+        attitude: Callable[[], tuple[float, float, float]],
+        rate_hz: float = 100.0,
+        clock: Clock = time.monotonic,
+    ) -> None:
+        self._attitude = attitude
+        self._period = 1.0 / rate_hz
+        self._clock = clock
+        self._start = clock()
+        self._pending = bytearray()
+        self.corrupt_every = 0
+        self.sent = 0
+        self.closed = False
+
+    def _produce(self) -> None:
+        # Sample n is due at start + n·period (computed, so the rate never drifts).
+        due = math.floor((self._clock() - self._start) / self._period + 1e-9) + 1
+        while self.sent < due:
+            packet = bytearray(angle_packet(Attitude(*self._attitude())))
+            self.sent += 1
+            if self.corrupt_every and self.sent % self.corrupt_every == 0:
+                packet[5] ^= 0xFF
+            self._pending += packet
+
+    @property
+    def in_waiting(self) -> int:
+        self._produce()
+        return len(self._pending)
+
+    def read(self, size: int = 1) -> bytes:
+        self._produce()
+        out = bytes(self._pending[:size])
+        del self._pending[:size]
+        return out
+
+    def close(self) -> None:
+        self.closed = True
