@@ -9,6 +9,7 @@ and out-of-range values raise `ConfigError` with the path (``valves.map[3].infla
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import ipaddress
 import math
 import types
@@ -433,6 +434,11 @@ def to_dict(cfg: Config) -> dict[str, Any]:
 
 def dump(cfg: Config) -> str:
     return yaml.safe_dump(to_dict(cfg), sort_keys=False, default_flow_style=None)
+
+
+def fingerprint(cfg: Config) -> str:
+    """A short hash of the effective config, stamped on results and recordings."""
+    return hashlib.sha256(dump(cfg).encode()).hexdigest()[:12]
 
 
 def with_backend(cfg: Config, backend: str) -> Config:

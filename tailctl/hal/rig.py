@@ -106,6 +106,9 @@ def mock_buses(cfg: Config, seed: int = 0) -> MockBuses:
     return buses
 
 
+GpioFactory = Callable[[str, LineConfig], Line]
+
+
 class Hardware:
     """Valves, ADCs and sensors of one rig, opened with every valve off."""
 
@@ -114,7 +117,7 @@ class Hardware:
         cfg: Config,
         i2c: I2CBus,
         spis: list[SPIBus],
-        gpio: Callable[[str, LineConfig], Line],
+        gpio: GpioFactory,
     ) -> None:
         self.cfg = cfg
         self.i2c = i2c
@@ -190,31 +193,52 @@ class Hardware:
         self.close()
 
 
-def open_hardware(cfg: Config, mock: MockBuses | None = None) -> Hardware:
-    """Open the rig the config names; ``mock`` (or backend "mock") uses emulated chips."""
-    if mock is None and cfg.hardware.backend == "mock":
-        mock = mock_buses(cfg)
-    if mock is not None:
-        buses = mock
+@dataclass
+class BusSet:
+    """The raw buses of a rig, before any driver: what `Hardware` and the HIL probes use."""
 
-        def mock_gpio(role: str, _line: LineConfig) -> Line:
-            return buses.lines[role]
+    i2c: I2CBus
+    spis: list[SPIBus]
+    gpio: GpioFactory
 
-        hw = Hardware(cfg, mock.i2c, list(mock.spi), mock_gpio)
-    else:
-        from tailctl.hal.linux import SMBusI2C, SpiDevSPI
 
-        i2c = SMBusI2C(cfg.i2c.bus)
+def mock_bus_set(buses: MockBuses) -> BusSet:
+    def mock_gpio(role: str, _line: LineConfig) -> Line:
+        return buses.lines[role]
+
+    return BusSet(buses.i2c, list(buses.spi), mock_gpio)
+
+
+def real_bus_set(cfg: Config) -> BusSet:
+    from tailctl.hal.linux import SMBusI2C, SpiDevSPI
+
+    i2c = SMBusI2C(cfg.i2c.bus)
+    try:
         spis: list[SPIBus] = [
             SpiDevSPI(d.bus, d.cs, cfg.adc.spi_mode, cfg.adc.spi_hz) for d in cfg.adc.devices
         ]
+    except BaseException:
+        i2c.close()
+        raise
 
-        def real_gpio(role: str, line: LineConfig) -> Line:
-            return GpiodLine(line, output=role != "busy")
+    def real_gpio(role: str, line: LineConfig) -> Line:
+        return GpiodLine(line, output=role != "busy")
 
-        hw = Hardware(cfg, i2c, spis, real_gpio)
+    return BusSet(i2c, spis, real_gpio)
+
+
+def open_on(cfg: Config, bus_set: BusSet) -> Hardware:
+    """Drivers on ``bus_set``, opened (valves off); the buses are released if that fails."""
+    hw = Hardware(cfg, bus_set.i2c, bus_set.spis, bus_set.gpio)
     try:
         return hw.open()
     except BaseException:
         hw.close()
         raise
+
+
+def open_hardware(cfg: Config, mock: MockBuses | None = None) -> Hardware:
+    """Open the rig the config names; ``mock`` (or backend "mock") uses emulated chips."""
+    if mock is None and cfg.hardware.backend == "mock":
+        mock = mock_buses(cfg)
+    return open_on(cfg, mock_bus_set(mock) if mock is not None else real_bus_set(cfg))
