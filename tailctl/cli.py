@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "tailctl.commands.config",
     "tailctl.commands.valves",
     "tailctl.commands.sensors",
+    "tailctl.commands.learn",
 )
 
 

@@ -1,0 +1,249 @@
+"""`tailctl record`, `tailctl dataset build`, `tailctl train …`, `tailctl export`.
+
+The learning pipeline's verbs (paper §III.C–D). torch is imported inside the handlers of
+``train`` and ``export`` only, so the daemon's CLI never loads it (the Pi has onnxruntime
+only); ``record`` and ``dataset`` need numpy and the twin.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from tailctl.cli import EXIT_OK, UsageError, config_from_args
+
+NET_CHOICES = ("fk", "ik", "ikp", "pcomp", "gru", "all")
+
+
+def _say(msg: str) -> None:
+    print(msg, flush=True)
+
+
+def _command_line(words: Sequence[str], args: argparse.Namespace,
+                  options: Sequence[tuple[str, str]]) -> str:
+    """The exact command that reproduces this run, every option spelt out."""
+    parts = ["tailctl", *words]
+    for flag, attr in options:
+        value = getattr(args, attr)
+        if isinstance(value, bool):
+            if value:
+                parts.append(flag)
+        elif isinstance(value, list):
+            parts += [flag, *map(str, value)]
+        elif value is not None:
+            parts += [flag, str(value)]
+    return shlex.join(parts)
+
+
+# ---------------------------------------------------------------------------------- record
+
+
+def _record(args: argparse.Namespace) -> int:
+    from tailctl.learn import acquire, protocol
+
+    if not args.sim:
+        raise UsageError("record: only --sim (the twin in lock-step) is available; recording "
+                         "a real tail needs the daemon's network client, not in this build")
+    cfg = config_from_args(args)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    done = set(acquire.completed_sets(out, args.sets))
+    if done:
+        _say(f"record: {len(done)} of {args.sets} sets already in {out}, resuming")
+    t0 = time.monotonic()
+    for index in range(args.sets):
+        if index in done:
+            continue
+        schedule = protocol.make_schedule(args.protocol, index, args.seed, args.cycles)
+        params = acquire.twin_params(args.randomise, args.seed, index)
+        started = time.monotonic()
+
+        def progress(i: int, n: int, index: int = index) -> None:
+            bar = "#" * (20 * i // n)
+            print(f"\rset {index + 1:2d}/{args.sets} [{bar:<20}] {i}/{n} ticks",
+                  end="", flush=True)
+
+        path = acquire.record_set_sim(cfg, schedule, out, params, args.seed + index, progress)
+        print(f"  -> {path} ({time.monotonic() - started:.1f} s)", flush=True)
+    _say(f"record: {args.sets} sets of protocol {args.protocol!r} in {out} "
+         f"({time.monotonic() - t0:.1f} s)")
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------- dataset
+
+
+def _dataset_build(args: argparse.Namespace) -> int:
+    from tailctl.learn import dataset as dsmod
+
+    sources = [Path(p) for p in args.sources]
+    if args.csv:
+        if not (args.time_col and args.pressure_cols and args.tip_cols):
+            raise UsageError("dataset build --csv needs --time-col, --pressure-cols, --tip-cols")
+        ds = dsmod.from_csv(sources, args.time_col, args.pressure_cols.split(","),
+                            args.tip_cols.split(","), args.test_sets, args.time_scale)
+    else:
+        dirs: list[Path] = []
+        for p in sources:
+            if (p / "header.json").is_file():
+                dirs.append(p)
+            else:
+                dirs += sorted(d for d in p.glob("set-*") if (d / "header.json").is_file()
+                               and not d.name.endswith(".partial"))
+        if not dirs:
+            raise UsageError(f"dataset build: no recordings in {[str(s) for s in sources]}")
+        latency = None if args.mocap_latency == "auto" else float(args.mocap_latency) / 1e3
+        ds = dsmod.from_recordings(dirs, args.test_sets, latency, source=args.source)
+    path = ds.save(args.out)
+    info = dsmod.summary(ds)
+    _say(f"dataset: {info['sets']} sets, {info['ticks']} ticks at 50 Hz; train {info['train']}"
+         f", test {info['test']}; mocap latency (ms) {info['latency_ms']}")
+    _say(f"dataset: {path} ({info['fingerprint']})")
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------- train
+
+
+def _train_config(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    from tailctl.learn.train import TrainConfig
+
+    return TrainConfig(max_epochs=args.max_epochs, patience=args.patience,
+                       max_seconds=args.max_seconds, seed=args.seed)
+
+
+def _spec(args: argparse.Namespace, name: str):  # type: ignore[no-untyped-def]
+    import dataclasses
+
+    from tailctl.learn.nets import TABLE_I
+
+    spec = TABLE_I[name]
+    if args.hidden:
+        spec = dataclasses.replace(spec, hidden=args.hidden)
+    if args.fc1:
+        spec = dataclasses.replace(spec, fc1=args.fc1)
+    return spec
+
+
+TRAIN_OPTIONS = (("--data", "data"), ("--run", "run"), ("--models", "models"),
+                 ("--seed", "seed"), ("--max-epochs", "max_epochs"), ("--patience", "patience"),
+                 ("--max-seconds", "max_seconds"), ("--hidden", "hidden"), ("--fc1", "fc1"),
+                 ("--trajectories", "trajectories"), ("--traj-ticks", "traj_ticks"),
+                 ("--threads", "threads"))
+
+
+def _train(args: argparse.Namespace) -> int:
+    import torch
+
+    from tailctl.learn import dataset as dsmod
+    from tailctl.learn import pipeline, report
+
+    torch.set_num_threads(args.threads)
+    ds = dsmod.Dataset.load(args.data)
+    run = Path(args.run)
+    run.mkdir(parents=True, exist_ok=True)
+    command = _command_line(["train", args.net], args, TRAIN_OPTIONS)
+    cfg = _train_config(args)
+    pcfg = pipeline.PcompConfig(trajectories=args.trajectories, ticks=args.traj_ticks)
+    names = pipeline.ALL_NETS if args.net == "all" else ("ik_gru" if args.net == "gru"
+                                                         else args.net,)
+    infos, seconds = {}, {}
+    t_all = time.monotonic()
+    for name in names:
+        t0 = time.monotonic()
+        _say(f"train {name}: {len(ds.train)} training sets, {len(ds.test)} test sets")
+        if name == "pcomp":
+            infos[name] = pipeline.train_pcomp(ds, run, cfg, pcfg, command,
+                                               _spec(args, name), _say)
+        else:
+            infos[name] = pipeline.train_recorded(name, ds, run, cfg, command,
+                                                  _spec(args, name), _say)
+        seconds[name] = time.monotonic() - t0
+    _say(f"train: {', '.join(names)} in {time.monotonic() - t_all:.1f} s; checkpoints in {run}")
+    if args.net == "all":
+        out = Path(args.models) if args.models else run / "models"
+        pipeline.export_run(run, out, names, _say)
+        rep = report.build(infos, seconds, command)
+        md_path, json_path = report.write(rep, run)
+        _say(report.markdown(rep))
+        _say(f"report: {md_path}, {json_path}")
+    return EXIT_OK
+
+
+def _export(args: argparse.Namespace) -> int:
+    import torch
+
+    from tailctl.learn import pipeline
+
+    torch.set_num_threads(1)
+    names = [("ik_gru" if n == "gru" else n) for n in (args.names or [])]
+    run = Path(args.run)
+    if not names:
+        names = [n for n in pipeline.ALL_NETS if (run / f"{n}.pt").is_file()]
+    if not names:
+        raise UsageError(f"export: no checkpoints in {run}")
+    pipeline.export_run(run, Path(args.out), names, _say)
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------- parser
+
+
+def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    rec = sub.add_parser("record", parents=[common],
+                         help="run an acquisition protocol through the daemon and record it")
+    rec.add_argument("--protocol", choices=("paper", "chirp", "steps"), default="paper")
+    rec.add_argument("--sets", type=int, default=18, help="number of sets (default 18)")
+    rec.add_argument("--cycles", type=int, default=60, help="1 s cycles per set (default 60)")
+    rec.add_argument("--seed", type=int, default=0)
+    rec.add_argument("--out", default="recordings", help="folder for set-NN recordings")
+    rec.add_argument("--sim", action="store_true", help="record the twin in lock-step")
+    rec.add_argument("--no-randomise", dest="randomise", action="store_false",
+                     help="twin with default parameters in every set (default: randomised)")
+    rec.set_defaults(func=_record)
+
+    ds = sub.add_parser("dataset", help="training data sets")
+    ds_sub = ds.add_subparsers(dest="dataset_verb", metavar="VERB")
+    ds_sub.required = True
+    build = ds_sub.add_parser("build", parents=[common],
+                              help="recordings (or CSV files) -> synchronised 50 Hz data set")
+    build.add_argument("sources", nargs="+",
+                       help="recording folders, folders of set-NN recordings, or CSV files")
+    build.add_argument("--out", required=True, help="data set file (.npz)")
+    build.add_argument("--test-sets", type=int, default=3, help="last N sets are test sets")
+    build.add_argument("--mocap-latency", default="auto",
+                       help="mocap latency in ms, or 'auto' (cross-correlation; default)")
+    build.add_argument("--source", default="", help="free text stored in the data set")
+    build.add_argument("--csv", action="store_true", help="sources are CSV files")
+    build.add_argument("--time-col", help="CSV: time column")
+    build.add_argument("--time-scale", type=float, default=1.0,
+                       help="CSV: seconds per time unit (0.001 for ms)")
+    build.add_argument("--pressure-cols", help="CSV: comma-separated pressure columns, in order")
+    build.add_argument("--tip-cols", help="CSV: the Y and Z columns, comma-separated")
+    build.set_defaults(func=_dataset_build)
+
+    tr = sub.add_parser("train", parents=[common], help="train FK, IK, IKP, P-comp, IK-GRU")
+    tr.add_argument("net", choices=NET_CHOICES)
+    tr.add_argument("--data", required=True, help="data set from `tailctl dataset build`")
+    tr.add_argument("--run", default="runs/latest", help="folder for checkpoints and report")
+    tr.add_argument("--models", help="train all: export here (default RUN/models)")
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--max-epochs", type=int, default=80)
+    tr.add_argument("--patience", type=int, default=10, help="early-stopping patience")
+    tr.add_argument("--max-seconds", type=float, default=150.0, help="time budget per net")
+    tr.add_argument("--hidden", type=int, help="override Table I hidden units (all nets)")
+    tr.add_argument("--fc1", type=int, help="override Table I FC1 size (all nets)")
+    tr.add_argument("--trajectories", type=int, default=300, help="P-comp trajectories")
+    tr.add_argument("--traj-ticks", type=int, default=640, help="P-comp trajectory length")
+    tr.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    tr.set_defaults(func=_train)
+
+    ex = sub.add_parser("export", parents=[common],
+                        help="checkpoints -> ONNX (streaming + sequence) + metadata JSON")
+    ex.add_argument("names", nargs="*", help="nets to export (default: every checkpoint)")
+    ex.add_argument("--run", default="runs/latest")
+    ex.add_argument("--out", default="models")
+    ex.set_defaults(func=_export)

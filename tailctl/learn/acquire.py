@@ -1,0 +1,98 @@
+"""Running an acquisition protocol through the daemon on the twin, one recording per set.
+
+Each set runs the real daemon tick (supervisor, bang-bang valve control, the drivers on the
+mock buses) in lock-step with the twin: every tick gets the schedule's set-points as a
+PRESSURE input, mocap frames reach the daemon as they are delivered (stamped on arrival,
+like MOCAP datagrams, so the camera latency is left for the data-set builder to find), and
+the daemon's recorder format stores both streams. A set is written to ``set-NN.partial`` and
+renamed to ``set-NN`` when complete, so an interrupted run resumes at the first missing set.
+Domain randomisation draws the twin's parameters per set.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from tailctl.config import Config
+from tailctl.control.safety import Command
+from tailctl.daemon import Daemon, LockStep, TickRecord
+from tailctl.learn.protocol import Schedule
+from tailctl.sim.params import Randomisation, TwinParams, randomised
+from tailctl.sim.rig import SimRig
+from tailctl.telemetry.recorder import Recorder
+
+Progress = Callable[[int, int], None]
+
+
+def set_dir(out: Path, index: int) -> Path:
+    return out / f"set-{index:02d}"
+
+
+def completed_sets(out: Path, n_sets: int) -> list[int]:
+    return [i for i in range(n_sets) if (set_dir(out, i) / "header.json").is_file()]
+
+
+def twin_params(randomise: bool, seed: int, index: int) -> TwinParams:
+    if not randomise:
+        return TwinParams()
+    rng = np.random.default_rng([seed, index, 99])
+    return randomised(TwinParams(), rng, Randomisation())
+
+
+def record_set_sim(
+    cfg: Config,
+    schedule: Schedule,
+    out: Path,
+    params: TwinParams,
+    seed: int,
+    progress: Progress | None = None,
+) -> Path:
+    """Record one set on the twin into ``out/set-NN`` (atomically, via ``.partial``)."""
+    final = set_dir(out, schedule.set_index)
+    partial = final.with_name(final.name + ".partial")
+    if partial.exists():
+        shutil.rmtree(partial)
+    header = {
+        "source": "twin",
+        "protocol": schedule.protocol,
+        "set_index": schedule.set_index,
+        "protocol_seed": schedule.seed,
+        "twin_seed": seed,
+        "twin_params": dataclasses.asdict(params),
+    }
+    with SimRig(cfg, params=params, seed=seed) as rig:
+        recorder = Recorder(partial, header=header, chunk_s=cfg.recorder.chunk_s,
+                            rate_hz=cfg.control.rate_hz)
+
+        def on_tick(r: TickRecord) -> None:
+            recorder.tick_row(r.t, r.tick, r.kpa, r.setpoints, r.valves, r.target,
+                              int(r.state), r.mocap)
+
+        daemon = Daemon(rig.cfg, rig.hardware, on_tick=on_tick)
+        twin = rig.twin
+
+        def on_mocap(_t_capture: float, y: float, z: float) -> None:
+            arrival = twin.time
+            daemon.inputs.put_mocap((y, z), arrival)
+            recorder.mocap_row(arrival, (y, z))
+
+        twin.on_mocap(on_mocap)
+        steps = LockStep(daemon, twin.step, t0=twin.time)
+        daemon.inputs.put_command(Command.RESUME, steps.now)
+        n = schedule.ticks
+        every = max(1, n // 20)
+        for i in range(n):
+            daemon.inputs.put_pressure(schedule.setpoints[i], steps.now)
+            steps.tick()
+            if progress is not None and (i + 1) % every == 0:
+                progress(i + 1, n)
+        recorder.close()
+        if recorder.error is not None:
+            raise OSError(f"{partial}: recording failed: {recorder.error}")
+    partial.rename(final)
+    return final

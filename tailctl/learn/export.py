@@ -1,0 +1,167 @@
+"""Export a trained `SeqNet` to ONNX (streaming and full-sequence forms) with its metadata.
+
+Both forms come from one wrapper whose state is an explicit input and output, so the
+streaming graph is the sequence graph at T = 1. Export checks itself: onnxruntime must
+reproduce PyTorch to within 1e-5 (in units of each output's training std) for a streamed run
+of several ticks and for a whole sequence, or the export fails. The metadata format is
+`tailctl.learn.metadata`.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnxruntime as ort
+import torch
+from torch import nn
+
+from tailctl import __version__
+from tailctl.learn import metadata as md
+from tailctl.learn.nets import SeqNet
+
+OPSET = 17
+VERIFY_TOL = 1e-5
+
+ROLES = {
+    "fk": "forward kinematics: chamber pressures (kPa abs) -> tip Y, Z (mm)",
+    "ik": "inverse kinematics: tip target Y, Z (mm) -> chamber pressures (kPa abs)",
+    "ikp": "inverse kinematics with look-ahead: target 10 ticks ahead -> pressures now",
+    "ik_gru": "inverse kinematics, GRU cell (paper §IV.D comparison)",
+    "pcomp": "pressure compensation: tip error target - FK(P_md) (mm) -> dP (kPa)",
+}
+
+
+class ExportError(RuntimeError):
+    """The exported graph does not reproduce the PyTorch net."""
+
+
+class _Graph(nn.Module):
+    """State in, state out, physical units: the DESIGN §5 interface."""
+
+    def __init__(self, net: SeqNet) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, x: torch.Tensor, *state: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        y, new_state = self.net(x, tuple(state))
+        return (y, *new_state)
+
+
+def _io_names(cell: str) -> tuple[list[str], list[str]]:
+    if cell == "lstm":
+        return ["x", "h0", "c0"], ["y", "h1", "c1"]
+    return ["x", "h0"], ["y", "h1"]
+
+
+def _export(net: SeqNet, path: Path, steps: int | None) -> None:
+    ins, outs = _io_names(net.spec.cell)
+    sample = (torch.zeros(1, steps or 4, net.n_in), *net.zero_state(1))
+    axes = None if steps else {"x": {1: "T"}, "y": {1: "T"}}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            _Graph(net).eval(), sample, str(path), input_names=ins, output_names=outs,
+            dynamic_axes=axes, opset_version=OPSET, dynamo=False,
+        )
+
+
+def _session(path: Path) -> ort.InferenceSession:
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    so.log_severity_level = 3
+    return ort.InferenceSession(str(path), sess_options=so, providers=["CPUExecutionProvider"])
+
+
+def run_stream(sess: ort.InferenceSession, x: np.ndarray, hidden: int) -> np.ndarray:
+    """Step a streaming graph over x [T, F] from the zero state; outputs [T, O]."""
+    ins = [i.name for i in sess.get_inputs()]
+    state = [np.zeros((1, 1, hidden), np.float32) for _ in ins[1:]]
+    ys = []
+    for row in np.asarray(x, np.float32):
+        out = sess.run(None, {"x": row[None, None], **dict(zip(ins[1:], state, strict=True))})
+        ys.append(out[0][0, 0])
+        state = out[1:]
+    return np.asarray(ys)
+
+
+def run_sequence(sess: ort.InferenceSession, x: np.ndarray, hidden: int) -> np.ndarray:
+    ins = [i.name for i in sess.get_inputs()]
+    feed = {"x": np.asarray(x, np.float32)[None]}
+    feed.update({n: np.zeros((1, 1, hidden), np.float32) for n in ins[1:]})
+    return sess.run(None, feed)[0][0]
+
+
+def verify(net: SeqNet, stream: Path, sequence: Path, x: np.ndarray) -> float:
+    """Largest ONNX − PyTorch difference (output std units) over both forms; raises if > tol."""
+    ref = net.run(x)
+    scale = net.y_std.double().numpy()
+    worst = 0.0
+    for path, runner in ((stream, run_stream), (sequence, run_sequence)):
+        got = runner(_session(path), x, net.spec.hidden)
+        err = float(np.max(np.abs(got - ref) / scale))
+        if not np.isfinite(err) or err > VERIFY_TOL:
+            raise ExportError(f"{path}: ONNX differs from PyTorch by {err:.3g} (std units)")
+        worst = max(worst, err)
+    return worst
+
+
+def export(
+    net: SeqNet,
+    name: str,
+    directory: str | Path,
+    x_check: np.ndarray,
+    data: dict[str, Any],
+    train_rmse: dict[str, float],
+    test_rmse_sets: list[dict[str, float]],
+    command: str,
+    inputs: list[str] | None = None,
+    outputs: list[str] | None = None,
+) -> md.ModelMetadata:
+    """Write ``<name>.onnx``, ``<name>.seq.onnx`` and ``<name>.json`` into ``directory``."""
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    net.eval()
+    stream, sequence = out / f"{name}.onnx", out / f"{name}.seq.onnx"
+    _export(net, stream, 1)
+    _export(net, sequence, None)
+    verify(net, stream, sequence, x_check)
+    std_in, std_out = md.feature_names(name)
+    ins, outs = _io_names(net.spec.cell)
+    keys = md.rmse_keys(name)
+    test_mean = {k: float(np.mean([s[k] for s in test_rmse_sets])) for k in keys}
+    meta = md.ModelMetadata(
+        name=name,
+        role=ROLES[name],
+        architecture={"cell": net.spec.cell, "hidden": net.spec.hidden, "fc1": net.spec.fc1,
+                      "dropout": net.spec.dropout, "layers": 1},
+        inputs=inputs or std_in,
+        outputs=outputs or std_out,
+        onnx={"stream": stream.name, "sequence": sequence.name, "opset": OPSET,
+              "stream_inputs": ins, "stream_outputs": outs,
+              "sha256": {p.name: md.sha256_file(p) for p in (stream, sequence)}},
+        state={"initial": "zeros", "shape": [1, 1, net.spec.hidden]},
+        normalisation={
+            "in_graph": True,
+            "input_mean": net.x_mean.double().tolist(),
+            "input_std": net.x_std.double().tolist(),
+            "output_mean": net.y_mean.double().tolist(),
+            "output_std": net.y_std.double().tolist(),
+        },
+        sample_period_s=md.SAMPLE_PERIOD_S,
+        lookahead=md.IKP_LOOKAHEAD if name == "ikp" else 0,
+        data=data,
+        train_rmse=train_rmse,
+        test_rmse=test_mean,
+        test_rmse_sets=test_rmse_sets,
+        command=command,
+        created=dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        tailctl_version=__version__,
+        torch_version=torch.__version__,
+    )
+    meta.validate(str(out / f"{name}.json"))
+    meta.write(out)
+    return meta

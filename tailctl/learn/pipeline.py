@@ -1,0 +1,195 @@
+"""The paper's §III.D as one run: FK, IK, IKP, IK-GRU from the data set, then ΔP targets and
+P-comp, each net saved as a checkpoint in a run folder that `export_run` turns into ONNX.
+
+A checkpoint (``<run>/<name>.pt``) holds the weights, sizes, normalisation, the streaming
+RMSE on the training sets and on each test set, the data fingerprint and the command line,
+i.e. everything the metadata needs, so export is a separate, repeatable step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from tailctl.learn import dataset as dsmod
+from tailctl.learn import export as exmod
+from tailctl.learn import pcomp
+from tailctl.learn.metadata import rmse_keys
+from tailctl.learn.nets import TABLE_I, NetSpec, SeqNet, build
+from tailctl.learn.train import TrainConfig, fit, stream_rmse
+
+Log = Callable[[str], None]
+RECORDED_NETS = ("fk", "ik", "ikp", "ik_gru")
+ALL_NETS = (*RECORDED_NETS, "pcomp")
+VAL_FRACTION = 0.15
+
+
+@dataclasses.dataclass(frozen=True)
+class PcompConfig:
+    trajectories: int = 300
+    ticks: int = 640
+    dp_lr: float = 1.0
+    dp_epochs: int = 100
+    batch: int = 60
+    test_fraction: float = 0.1
+    p_limits: tuple[float, float] = (40.0, 210.0)
+
+
+def rmse_dict(name: str, err_rms: np.ndarray) -> dict[str, float]:
+    """Per-output RMSE → the metadata keys: FK per axis, pressure nets over all channels."""
+    if name == "fk":
+        return {"y_mm": float(err_rms[0]), "z_mm": float(err_rms[1])}
+    return {"kpa": float(np.sqrt(np.mean(err_rms**2)))}
+
+
+def _pooled_rmse(net: SeqNet, pairs: Sequence[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """RMSE per output over several whole sequences, each run from the zero state."""
+    sq = [stream_rmse(net, x, y) ** 2 * len(x) for x, y in pairs]
+    return np.sqrt(np.sum(sq, axis=0) / sum(len(x) for x, _ in pairs))
+
+
+def save_checkpoint(path: Path, net: SeqNet, info: dict[str, Any]) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save({"spec": dataclasses.asdict(net.spec), "state_dict": net.state_dict(),
+                "n_in": net.n_in, "n_out": net.n_out, **info}, tmp)
+    tmp.replace(path)
+
+
+def load_checkpoint(path: Path) -> tuple[SeqNet, dict[str, Any]]:
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no checkpoint (train that net first)")
+    ck = torch.load(path, weights_only=False)
+    spec = NetSpec(**ck["spec"])
+    zeros_in, zeros_out = np.zeros(ck["n_in"]), np.zeros(ck["n_out"])
+    net = SeqNet(spec, zeros_in, np.ones(ck["n_in"]), zeros_out, np.ones(ck["n_out"]))
+    net.load_state_dict(ck["state_dict"])
+    net.eval()
+    return net, ck
+
+
+def data_info(ds: dsmod.Dataset) -> dict[str, Any]:
+    return {"fingerprint": ds.fingerprint(), "train_sets": [ds.sets[i].name for i in ds.train],
+            "test_sets": [ds.sets[i].name for i in ds.test], "source": ds.source}
+
+
+def train_recorded(
+    name: str,
+    ds: dsmod.Dataset,
+    run: Path,
+    cfg: TrainConfig,
+    command: str,
+    spec: NetSpec | None = None,
+    log: Log = print,
+) -> dict[str, Any]:
+    """Train one of FK / IK / IKP / IK-GRU on the data set; save ``run/<name>.pt``."""
+    train_pairs = [dsmod.pairs(name, ds.sets[i]) for i in ds.train]
+    test_pairs = [dsmod.pairs(name, ds.sets[i]) for i in ds.test]
+    parts = [dsmod.split_validation(x, y, VAL_FRACTION) for x, y in train_pairs]
+    fit_pairs, val_pairs = [p[0] for p in parts], [p[1] for p in parts]
+    torch.manual_seed(cfg.seed)
+    net = build(name, np.concatenate([x for x, _ in fit_pairs]),
+                np.concatenate([y for _, y in fit_pairs]), spec or TABLE_I[name])
+    hist = fit(net, fit_pairs, val_pairs, cfg, log, label=name)
+    info = {
+        "name": name,
+        "train_rmse": rmse_dict(name, _pooled_rmse(net, train_pairs)),
+        "test_rmse_sets": [rmse_dict(name, stream_rmse(net, x, y)) for x, y in test_pairs],
+        "data": data_info(ds),
+        "command": command,
+        "x_check": test_pairs[0][0][:200],
+        "history": dataclasses.asdict(hist),
+    }
+    save_checkpoint(run / f"{name}.pt", net, info)
+    log(f"{name}: train {info['train_rmse']}  test {info['test_rmse_sets']}")
+    return info
+
+
+def train_pcomp(
+    ds: dsmod.Dataset,
+    run: Path,
+    cfg: TrainConfig,
+    pcfg: PcompConfig,
+    command: str,
+    spec: NetSpec | None = None,
+    log: Log = print,
+) -> dict[str, Any]:
+    """ΔP targets through the frozen FK and IK of ``run``, then P-comp on (E_T → ΔP)."""
+    fk, _ = load_checkpoint(run / "fk.pt")
+    ik, _ = load_checkpoint(run / "ik.pt")
+    tips = np.concatenate([ds.sets[i].tip for i in ds.train])
+    ws = pcomp.Workspace.from_tips(tips)
+    trajs = pcomp.make_trajectories(pcfg.trajectories, pcfg.ticks, ws, seed=cfg.seed)
+    log(f"pcomp: {pcfg.trajectories} trajectories x {pcfg.ticks} ticks = {trajs.sequences} "
+        f"sequences of {pcomp.SEQUENCE_TICKS}; workspace centre {ws.centre}, "
+        f"r {ws.radius_mm:.0f} mm")
+    t0 = time.monotonic()
+    dp = pcomp.delta_p_targets(fk, ik, trajs, pcfg.p_limits, pcfg.batch, log,
+                               lr=pcfg.dp_lr, epochs=pcfg.dp_epochs)
+    dp_seconds = time.monotonic() - t0
+    n = len(trajs.targets)
+    n_test = max(1, round(n * pcfg.test_fraction))
+    n_val = max(1, round(n * pcfg.test_fraction))
+    order = np.random.default_rng([cfg.seed, 11]).permutation(n)
+    test_i, val_i, fit_i = order[:n_test], order[n_test : n_test + n_val], order[n_test + n_val :]
+
+    def seqs(idx: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        return [(dp.error[i], dp.dp[i]) for i in idx]
+
+    fit_pairs = seqs(fit_i)
+    torch.manual_seed(cfg.seed)
+    net = build("pcomp", dp.error[fit_i].reshape(-1, 2), dp.dp[fit_i].reshape(-1, 10),
+                spec or TABLE_I["pcomp"])
+    hist = fit(net, fit_pairs, seqs(val_i), cfg, log, label="pcomp")
+    fam_stats = {
+        fam: {"loss_start": float(dp.loss_start[trajs.family == k].mean()),
+              "loss_end": float(dp.loss_end[trajs.family == k].mean())}
+        for k, fam in enumerate(pcomp.FAMILIES)
+    }
+    info = {
+        "name": "pcomp",
+        "train_rmse": rmse_dict("pcomp", _pooled_rmse(net, fit_pairs)),
+        "test_rmse_sets": [rmse_dict("pcomp", _pooled_rmse(net, seqs(test_i)))],
+        "data": {**data_info(ds), "trajectories": n, "ticks": pcfg.ticks,
+                 "sequences": trajs.sequences, "dp_seconds": dp_seconds,
+                 "dp_epochs": dp.epochs, "families": fam_stats,
+                 "fk_sim": fk_sim_gain(fk, ik, net, trajs.targets[test_i])},
+        "command": command,
+        "x_check": dp.error[test_i[0]][:200],
+        "history": dataclasses.asdict(hist),
+    }
+    save_checkpoint(run / "pcomp.pt", net, info)
+    log(f"pcomp: train {info['train_rmse']}  test {info['test_rmse_sets']}  "
+        f"FK-sim {info['data']['fk_sim']}")
+    return info
+
+
+def fk_sim_gain(fk: SeqNet, ik: SeqNet, pc: SeqNet, targets: np.ndarray) -> dict[str, float]:
+    """Tracking RMSE (mm) with FK as the simulator: IK-only vs IK + P-comp (paper §IV.B)."""
+    t = torch.as_tensor(targets, dtype=torch.float32)
+    p_md = pcomp.run_batch(ik, t)
+    t_md = pcomp.run_batch(fk, p_md)
+    p_cp = p_md + pcomp.run_batch(pc, t - t_md)
+    t_cp = pcomp.run_batch(fk, p_cp)
+    ik_only = float(torch.sqrt(torch.mean((t_md - t) ** 2)))
+    ppc = float(torch.sqrt(torch.mean((t_cp - t) ** 2)))
+    return {"ik_only_mm": ik_only, "ppc_mm": ppc}
+
+
+def export_run(run: Path, out: Path, names: Sequence[str], log: Log = print) -> list[Path]:
+    """Every named checkpoint of ``run`` → ONNX (both forms) + metadata in ``out``."""
+    written = []
+    for name in names:
+        net, ck = load_checkpoint(run / f"{name}.pt")
+        meta = exmod.export(net, name, out, ck["x_check"], ck["data"], ck["train_rmse"],
+                            ck["test_rmse_sets"], ck["command"])
+        keys = rmse_keys(name)
+        log(f"exported {name}: {out / meta.onnx['stream']} (+ .seq.onnx, .json); test "
+            + ", ".join(f"{k} {meta.test_rmse[k]:.2f}" for k in keys))
+        written.append(out / f"{name}.json")
+    return written

@@ -1,0 +1,154 @@
+"""Training a `SeqNet` so that it is valid when run streaming, tick by tick from a reset.
+
+Truncated back-propagation through time with the state carried: every training set is cut
+into streams (at a random offset each epoch) that start from the zero state, as the daemon's
+nets do after a reset; a batch of streams is walked in short windows, the state detached but
+carried from one window to the next. Validation and test run each held-out sequence whole
+from the zero state, i.e. exactly the streaming computation. Adam with the paper's initial
+rate (Table I), gradient clipping, the rate halved on a plateau, early stopping on the
+validation loss with the best weights kept.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from tailctl.learn.nets import SeqNet
+
+Pair = tuple[np.ndarray, np.ndarray]
+Log = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    max_epochs: int = 80
+    patience: int = 10
+    stream_ticks: int = 400
+    window_ticks: int = 50
+    batch: int = 32
+    clip: float = 1.0
+    max_seconds: float = 240.0
+    seed: int = 0
+    lr: float | None = None  # None: the net's Table I rate
+
+
+@dataclass
+class History:
+    epochs: int = 0
+    best_epoch: int = 0
+    best_val: float = math.inf
+    seconds: float = 0.0
+    val: list[float] = field(default_factory=list)
+    train: list[float] = field(default_factory=list)
+    stopped: str = ""
+
+
+def _streams(seqs: Sequence[Pair], length: int, rng: np.random.Generator) -> Pair:
+    """Cut every sequence into equal streams [S, length, ·] from a random first offset."""
+    xs, ys = [], []
+    for x, y in seqs:
+        n = len(x)
+        if n < length:
+            xs.append(x[None])
+            ys.append(y[None])
+            continue
+        start = int(rng.integers(0, n % length + 1)) if n % length else 0
+        k = (n - start) // length
+        xs.append(x[start : start + k * length].reshape(k, length, -1))
+        ys.append(y[start : start + k * length].reshape(k, length, -1))
+    common = min(a.shape[1] for a in xs)
+    return (np.concatenate([a[:, :common] for a in xs]),
+            np.concatenate([a[:, :common] for a in ys]))
+
+
+def _tensor(a: np.ndarray) -> torch.Tensor:
+    return torch.as_tensor(a, dtype=torch.float32)
+
+
+@torch.no_grad()
+def stream_mse(net: SeqNet, seqs: Sequence[Pair]) -> float:
+    """Normalised MSE over whole sequences run from the zero state (the streaming mode)."""
+    net.eval()
+    total, count = 0.0, 0
+    for x, y in seqs:
+        yn, _ = net.forward_normalised(net.normalise_x(_tensor(x)[None]), net.zero_state(1))
+        err = yn[0] - net.normalise_y(_tensor(y))
+        total += float((err**2).sum())
+        count += err.numel()
+    return total / max(count, 1)
+
+
+@torch.no_grad()
+def stream_rmse(net: SeqNet, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Per-output RMSE in physical units of one whole sequence run from the zero state."""
+    pred = net.run(x)
+    return np.sqrt(np.mean((pred - y) ** 2, axis=0))
+
+
+def fit(
+    net: SeqNet,
+    train: Sequence[Pair],
+    val: Sequence[Pair],
+    cfg: TrainConfig,
+    log: Log = print,
+    label: str = "",
+) -> History:
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr or net.spec.lr)
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=3)
+    hist = History()
+    best_state = {k: v.clone() for k, v in net.state_dict().items()}
+    t_start = time.monotonic()
+    for epoch in range(1, cfg.max_epochs + 1):
+        net.train()
+        xs, ys = _streams(train, cfg.stream_ticks, rng)
+        order = rng.permutation(len(xs))
+        losses = []
+        for b in range(0, len(order), cfg.batch):
+            idx = order[b : b + cfg.batch]
+            xb = net.normalise_x(_tensor(xs[idx]))
+            yb = net.normalise_y(_tensor(ys[idx]))
+            state = net.zero_state(len(idx))
+            for w in range(0, xb.shape[1], cfg.window_ticks):
+                pred, state = net.forward_normalised(xb[:, w : w + cfg.window_ticks], state)
+                state = tuple(s.detach() for s in state)
+                loss = torch.mean((pred - yb[:, w : w + cfg.window_ticks]) ** 2)
+                opt.zero_grad()
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.clip)
+                opt.step()
+                losses.append(loss.item())
+        val_mse = stream_mse(net, val)
+        sched.step(val_mse)
+        hist.epochs = epoch
+        hist.train.append(float(np.mean(losses)))
+        hist.val.append(val_mse)
+        elapsed = time.monotonic() - t_start
+        mark = ""
+        if val_mse < hist.best_val:
+            hist.best_val, hist.best_epoch = val_mse, epoch
+            best_state = {k: v.clone() for k, v in net.state_dict().items()}
+            mark = " *"
+        log(f"{label} epoch {epoch:3d}  train {hist.train[-1]:.4f}  val {val_mse:.4f}  "
+            f"lr {opt.param_groups[0]['lr']:.4g}  {elapsed:5.1f} s{mark}")
+        if epoch - hist.best_epoch >= cfg.patience:
+            hist.stopped = f"early stop: no better validation for {cfg.patience} epochs"
+            break
+        if elapsed > cfg.max_seconds:
+            hist.stopped = f"time budget {cfg.max_seconds:.0f} s reached"
+            break
+    else:
+        hist.stopped = f"max epochs {cfg.max_epochs}"
+    net.load_state_dict(best_state)
+    net.eval()
+    hist.seconds = time.monotonic() - t_start
+    log(f"{label} done: best val {hist.best_val:.4f} at epoch {hist.best_epoch} "
+        f"({hist.stopped}, {hist.seconds:.1f} s)")
+    return hist
