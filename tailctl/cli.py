@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "tailctl.commands.valves",
     "tailctl.commands.sensors",
     "tailctl.commands.learn",
+    "tailctl.commands.daemon",
 )
 
 

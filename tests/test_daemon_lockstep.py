@@ -146,7 +146,7 @@ def test_stop_request_trips_and_shuts_every_valve():
     daemon.inputs.put_pressure(SETPOINTS, steps.now)
     steps.run(ticks=3)
     assert daemon.latest is not None and daemon.latest.valves != 0
-    daemon.inputs.request_stop("SIGTERM", steps.now)
+    daemon.inputs.request_stop("SIGTERM")
     record = steps.tick()
     assert daemon.stopped and record.state is State.SAFE and record.reason == "SIGTERM"
     assert record.valves == 0 and interlock_violations(cfg, buses) == 0
@@ -175,17 +175,22 @@ def test_target_input_refused_without_ppc_and_pressure_mode_keeps_working():
     daemon.inputs.put_command(Command.RESUME, steps.now)
     daemon.inputs.put_pressure(SETPOINTS, steps.now)
     steps.tick()
-    assert daemon.inputs.put_targets(steps.now) is False
+    assert daemon.inputs.put_targets(np.array([[10.0, 20.0]]), steps.now) is False
     assert daemon.inputs.refused["no-ppc"] == 1 and daemon.inputs.mode == "pressure"
     assert np.allclose(steps.tick().setpoints, SETPOINTS)
 
 
 class _FailingPipeline:
-    def setpoints(self, now, targets, kpa):
+    lookahead = 0
+
+    def step(self, tick, target, ahead):
         raise RuntimeError("onnx session lost")
 
     def reset(self):
         pass
+
+    def estimate(self, kpa):
+        return np.full(2, np.nan)
 
 
 def test_failing_pipeline_trips_safe_not_the_loop():
@@ -195,7 +200,7 @@ def test_failing_pipeline_trips_safe_not_the_loop():
     daemon = Daemon(cfg, open_hardware(cfg, buses), pipeline=_FailingPipeline())
     steps = LockStep(daemon, twin.step)
     daemon.inputs.put_command(Command.RESUME, steps.now)
-    assert daemon.inputs.put_targets(steps.now)
+    assert daemon.inputs.put_targets(np.array([[10.0, 20.0]]), steps.now)
     record = steps.tick()
     assert record.state is State.SAFE and "onnx session lost" in record.reason
     assert record.valves == 0

@@ -20,6 +20,9 @@ from enum import IntEnum
 import numpy as np
 
 from tailctl.config import LimitsConfig, SafetyConfig
+from tailctl.net.protocol import Command  # the COMMAND payload codes of DESIGN §4
+
+__all__ = ["Command", "State", "Supervisor", "TickHealth", "Transition"]
 
 
 class State(IntEnum):
@@ -29,16 +32,6 @@ class State(IntEnum):
     HOLD = 3  # keeping the last set-points (stale input or COMMAND hold)
     SAFE = 4  # every valve shut, latched until resume
     VENT = 5  # every chamber regulated to ambient, latched until resume
-
-
-class Command(IntEnum):
-    """COMMAND datagram payloads (DESIGN §4)."""
-
-    HOLD = 0
-    RESUME = 1
-    SAFE = 2
-    VENT = 3
-    NEUTRAL = 4
 
 
 @dataclass(frozen=True)
