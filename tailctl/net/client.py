@@ -72,7 +72,8 @@ class TailClient:
     def address(self) -> tuple[str, int]:
         return self.sock.getsockname()[:2]
 
-    def _next(self) -> tuple[int, int]:
+    def next_header(self) -> tuple[int, int]:
+        """The next (seq, stamp_us), also for hand-made datagrams sent with `send_raw`."""
         self.seq = (self.seq + 1) % SEQ_MOD
         return self.seq, time.time_ns() // 1000
 
@@ -81,7 +82,7 @@ class TailClient:
         self.sent += 1
 
     def _samples(self, kind: Kind, rows: Rows) -> int:
-        seq, stamp = self._next()
+        seq, stamp = self.next_header()
         self.send_raw(encode_samples(kind, rows, seq, stamp, self.key))
         return seq
 
@@ -101,12 +102,12 @@ class TailClient:
         return self._samples(Kind.PRESSURE, rows)
 
     def command(self, command: Command) -> int:
-        seq, stamp = self._next()
+        seq, stamp = self.next_header()
         self.send_raw(encode_command(command, seq, stamp, self.key))
         return seq
 
     def _request(self, kind: Kind, timeout: float | None) -> dict[str, Any]:
-        seq, stamp = self._next()
+        seq, stamp = self.next_header()
         self.send_raw(encode_request(kind, seq, stamp, self.key))
         deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
         while True:

@@ -1,0 +1,173 @@
+"""NetServer + TailClient over a real UDP socket on 127.0.0.1 (never any other address)."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import queue
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from structlog.testing import capture_logs
+
+from tailctl.config import Config, ConfigError, load
+from tailctl.net import protocol as p
+from tailctl.net.client import TailClient
+from tailctl.net.server import NetServer
+
+KEY = b"loopback-test-key-0123456789"
+
+
+class Running:
+    """A NetServer on its own asyncio loop thread, as the daemon runs it."""
+
+    def __init__(self, cfg: Config, fail_on: p.Kind | None = None, clock=time.monotonic) -> None:
+        self.messages: queue.Queue[tuple[p.Message, tuple[str, int], float]] = queue.Queue()
+        self.fail_on = fail_on
+        self.loop = asyncio.new_event_loop()
+        self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
+        self.thread.start()
+        self.server = NetServer(cfg, self._on_message, status=lambda: {"tick": 42}, clock=clock)
+        with capture_logs() as self.logs:
+            asyncio.run_coroutine_threadsafe(self.server.start(), self.loop).result(5)
+
+    def _on_message(self, msg: p.Message, source: tuple[str, int], now: float) -> None:
+        if msg.kind is self.fail_on:
+            raise RuntimeError("consumer bug")
+        self.messages.put((msg, source, now))
+
+    def next(self) -> p.Message:
+        return self.messages.get(timeout=2.0)[0]
+
+    def stop(self) -> None:
+        self.loop.call_soon_threadsafe(self.server.close)
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join(5)
+        self.loop.close()
+
+
+def loopback_cfg(tmp_path: Path, key: bool = True, **net: object) -> Config:
+    cfg = load(None)
+    fields: dict[str, object] = {"bind": "127.0.0.1", "port": 0, **net}
+    if key:
+        (tmp_path / "tail.key").write_bytes(KEY + b"\n")
+        fields["key_file"] = str(tmp_path / "tail.key")
+    return dataclasses.replace(cfg, net=dataclasses.replace(cfg.net, **fields))
+
+
+@pytest.fixture
+def signed(tmp_path: Path) -> Iterator[Running]:
+    running = Running(loopback_cfg(tmp_path, allow=("127.0.0.1",)))
+    yield running
+    running.stop()
+
+
+def test_signed_messages_reach_the_callback_and_bad_ones_are_counted(signed: Running) -> None:
+    host, port = signed.server.address
+    assert host == "127.0.0.1" and port > 0
+    assert not any(e["event"] == "net.open" for e in signed.logs)
+    with TailClient(host, port, key=KEY) as tail:
+        tail.command(p.Command.RESUME)
+        assert signed.next().body is p.Command.RESUME
+        chunk = np.array([[10.0, 20.0], [11.0, 21.0], [12.0, 22.0]])
+        tail.targets(chunk)
+        msg = signed.next()
+        assert msg.kind is p.Kind.TARGET and np.allclose(msg.body, chunk)
+        tail.pressure([120.0] * 10)
+        assert signed.next().body.shape == (1, 10)
+        with TailClient(host, port) as unsigned:
+            unsigned.command(p.Command.RESUME)
+        with TailClient(host, port, key=b"wrong-key-wrong-key-wrong") as forger:
+            forger.command(p.Command.RESUME)
+        replay = p.encode_command(p.Command.VENT, *tail.next_header(), KEY)
+        tail.send_raw(replay)
+        assert signed.next().body is p.Command.VENT
+        tail.send_raw(replay)
+        tail.targets([[500.0, 0.0]])
+        status = tail.status()
+    assert signed.messages.empty()
+    assert status["tick"] == 42
+    net = status["net"]
+    assert net["dropped"] == {
+        "missing_tag": 1,
+        "bad_tag": 1,
+        "replay": 1,
+        "out_of_workspace": 1,
+    }
+    assert net["accepted"]["COMMAND"] == 2 and net["accepted"]["TARGET"] == 1
+
+
+def test_unsigned_status_request_gets_no_answer(signed: Running) -> None:
+    with TailClient(*signed.server.address) as tail, pytest.raises(TimeoutError):
+        tail.status(timeout=0.3)
+    assert signed.server.gate.dropped["missing_tag"] == 1
+
+
+def test_subscribe_lease_expires(tmp_path: Path) -> None:
+    now = [100.0]
+    running = Running(loopback_cfg(tmp_path, subscription_s=5.0), clock=lambda: now[0])
+    try:
+        with TailClient(*running.server.address, key=KEY) as tail:
+            assert tail.subscribe() == 5.0
+            assert running.server.subscribers() == [tail.address]
+            now[0] = 104.0
+            assert running.server.subscribers() == [tail.address]
+            now[0] = 105.5
+            assert running.server.subscribers() == []
+    finally:
+        running.stop()
+
+
+def test_subscribers_are_capped(tmp_path: Path) -> None:
+    running = Running(loopback_cfg(tmp_path, max_subscribers=1))
+    try:
+        with (
+            TailClient(*running.server.address, key=KEY) as a,
+            TailClient(*running.server.address, key=KEY) as b,
+        ):
+            a.subscribe()
+            with pytest.raises(ConnectionRefusedError):
+                b.subscribe()
+            assert running.server.subscribers() == [a.address]
+    finally:
+        running.stop()
+
+
+def test_a_failing_callback_is_counted_and_the_server_keeps_serving(tmp_path: Path) -> None:
+    running = Running(loopback_cfg(tmp_path, key=False), fail_on=p.Kind.MOCAP)
+    try:
+        assert any(e["event"] == "net.open" and e["log_level"] == "warning" for e in running.logs)
+        with TailClient(*running.server.address) as tail:
+            tail.mocap([[1.0, 2.0]])
+            tail.torso([[5.0, -3.0]])
+            assert running.next().kind is p.Kind.TORSO
+            assert tail.status()["net"]["callback_errors"] == 1
+    finally:
+        running.stop()
+
+
+def test_client_reads_telemetry_and_rejects_unsigned_frames() -> None:
+    with TailClient("127.0.0.1", 9, key=KEY) as tail:
+        t = p.Telemetry(7, 2, 0, 10, 0b11, np.full(10, 101.0), np.full(10, 120.0),
+                        (1.0, 2.0), (1.5, 2.5), 40.0, 0, 3, "resume")  # fmt: skip
+        with TailClient("127.0.0.1", tail.address[1]) as sender:
+            sender.send_raw(p.encode_telemetry(t, 1, 2))  # unsigned: ignored
+            sender.send_raw(p.encode_telemetry(t, 2, 3, KEY))
+        got = tail.telemetry(timeout=2.0)
+        assert got is not None and got.tick == 7 and got.reason == "resume"
+        assert tail.rejected == 1
+        assert tail.telemetry(timeout=0.05) is None
+
+
+def test_unreadable_or_short_key_file_is_a_config_error(tmp_path: Path) -> None:
+    cfg = loopback_cfg(tmp_path)
+    (tmp_path / "tail.key").write_bytes(b"short\n")
+    with pytest.raises(ConfigError, match=r"net\.key_file: .* need at least 16"):
+        NetServer(cfg, lambda *a: None)
+    (tmp_path / "tail.key").unlink()
+    with pytest.raises(ConfigError, match="cannot read"):
+        NetServer(cfg, lambda *a: None)
