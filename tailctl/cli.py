@@ -22,8 +22,11 @@ COMMAND_MODULES = (
     "tailctl.commands.config",
     "tailctl.commands.valves",
     "tailctl.commands.sensors",
+    "tailctl.commands.check",
     "tailctl.commands.learn",
     "tailctl.commands.daemon",
+    "tailctl.commands.ppc",
+    "tailctl.commands.sim",
 )
 
 

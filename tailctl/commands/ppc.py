@@ -1,0 +1,116 @@
+"""`tailctl eval` (the paper's Table III, in FK-simulation and closed loop on the twin) and
+`tailctl bench ppc` (streaming vs window latency of the full PPC)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from tailctl.cli import EXIT_FAULT, EXIT_OK, UsageError, config_from_args
+from tailctl.commands.daemon import bench_group
+from tailctl.config import with_backend
+from tailctl.ppc import evaluate, report
+from tailctl.ppc.models import ModelError, models_dir
+from tailctl.ppc.pipeline import PipelineError, load_models
+
+
+def _models_path(args: argparse.Namespace) -> Path:
+    if args.models:
+        return Path(args.models)
+    cfg = config_from_args(args)
+    return models_dir(cfg.resolve(cfg.ppc.models_dir) if cfg.ppc.models_dir else None)
+
+
+def _speeds(text: str) -> tuple[float, ...]:
+    try:
+        speeds = tuple(float(s) for s in text.split(","))
+    except ValueError as exc:
+        raise UsageError(f"--speeds wants numbers like 60,75,85, got {text!r}") from exc
+    if not speeds or min(speeds) <= 0:
+        raise UsageError("--speeds must be positive mm/s")
+    return speeds
+
+
+def _eval(args: argparse.Namespace) -> int:
+    directory = _models_path(args)
+    models = load_models(directory)
+    if "fk" not in models.nets:
+        print(f"tailctl: eval needs the FK net: {models.errors['fk']}", file=sys.stderr)
+        return EXIT_FAULT
+    for name, reason in models.errors.items():
+        print(f"tailctl eval: skipping what needs {name}: {reason}", file=sys.stderr)
+    cfg = with_backend(config_from_args(args), "mock") if args.sim else None
+
+    def progress(run: evaluate.Run) -> None:
+        row = run.row()
+        if args.json:
+            print(json.dumps(row), flush=True)
+        else:
+            print(f"{row['where']:<11} {row['shape']:<10} {row['speed_mm_s']:>5g} mm/s "
+                  f"{report._label(row):<16} Y {row['rmse_y_mm']:6.2f}  Z {row['rmse_z_mm']:6.2f}"
+                  f"  nRMSE {row['nrmse_pct']:5.2f} %", file=sys.stderr, flush=True)
+
+    try:
+        runs = evaluate.run_suite(models, cfg, _speeds(args.speeds), args.loops, progress)
+    except (ModelError, PipelineError) as exc:
+        print(f"tailctl: eval: {exc}", file=sys.stderr)
+        return EXIT_FAULT
+    written = report.write(runs, Path(args.out))
+    if not args.json:
+        print(report.markdown(runs))
+    print(f"tailctl eval: wrote {', '.join(str(p) for p in written[:2])} and "
+          f"{len(written) - 2} plots in {args.out}", file=sys.stderr)
+    return EXIT_OK
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from tailctl.ppc.latency import bench
+
+    cfg = config_from_args(args)
+    try:
+        figures = bench(_models_path(args), ticks=args.ticks,
+                        min_kpa=cfg.limits.min_kpa, max_kpa=cfg.limits.max_kpa)
+    except ModelError as exc:
+        print(f"tailctl: bench ppc: {exc}", file=sys.stderr)
+        return EXIT_FAULT
+    if args.json:
+        print(json.dumps(figures))
+    else:
+        print(f"streaming PPC  median {figures['stream_median_us']:8.1f} µs   "
+              f"p99 {figures['stream_p99_us']:8.1f} µs   (one fused run() per tick)")
+        print(f"  separate     median {figures['separate_median_us']:8.1f} µs   "
+              f"p99 {figures['separate_p99_us']:8.1f} µs   (three sessions)")
+        print(f"window method  median {figures['window_median_us']:8.1f} µs   "
+              f"p99 {figures['window_p99_us']:8.1f} µs   ({figures['window']} samples)")
+        print(f"ratio {figures['ratio']:.1f}×   models {figures['models']} ({figures['sizes']})")
+    return EXIT_OK
+
+
+def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    ev = sub.add_parser(
+        "eval", parents=[common],
+        help="evaluate IK-only / PPC / PPC-IKP / linear baselines (FK-sim; --sim: closed loop)",
+        description="Table III of the paper for the shipped (or --models) nets: RMSE Y/Z and "
+        "nRMSE (of the 200 mm workspace) on circle, hexagon and square at 60-85 mm/s and "
+        "quasi-static polygons, in FK-simulation and, with --sim, closed loop through the "
+        "daemon on the digital twin. Writes a Markdown + JSON report and PNG plots.",
+    )
+    ev.add_argument("--sim", action="store_true",
+                    help="also run closed loop on the twin (daemon, real drivers, mock buses)")
+    ev.add_argument("--json", action="store_true", help="print one JSON object per result line")
+    ev.add_argument("--models", metavar="DIR", help="models folder (default: config, shipped)")
+    ev.add_argument("--out", metavar="DIR", default="eval-report", help="report folder")
+    ev.add_argument("--speeds", default="60,75,85", help="non-static speeds, mm/s")
+    ev.add_argument("--loops", type=int, default=3,
+                    help="loops per shape; the first is a warm-up (default 3)")
+    ev.set_defaults(func=_eval)
+
+    b = bench_group(sub).add_parser(
+        "ppc", parents=[common], help="per-tick PPC latency: streaming vs 100-sample window",
+    )
+    b.add_argument("--json", action="store_true", help="one JSON object")
+    b.add_argument("--models", metavar="DIR", help="models folder (default: config, shipped)")
+    b.add_argument("--ticks", type=int, default=3000, help="ticks timed per method")
+    b.set_defaults(func=_bench)

@@ -1,0 +1,225 @@
+"""The evaluation of the PPC modes the way the paper does it, plus closed loop on the twin.
+
+Two places a mode's set-points can go:
+
+- ``fk_sim``: into the FK net used as the simulator (paper §IV.B, Fig. 6(d), Table III
+  "Simulation"). The PPC's own FK is that simulator, so this measures how well P-comp undoes
+  the IK's error under the nets' own model of the tail.
+- ``closed_loop``: into the real daemon (`tailctl.daemon.Daemon`, lock-step) through the
+  real valve controller, drivers and mock buses to the digital twin; the achieved end-point
+  is the twin's tip (Table III "Experiment", on the twin instead of the tail).
+
+Every run follows one plan: hold the shape's first point for `SETTLE_S` (the tail travels
+there from rest and the nets' state warms up), then trace the shape ``loops`` times; the
+first loop is a warm-up and the rest is scored. Quasi-static polygons (paper §IV.C) run one
+loop, all scored. Reciprocating sweeps give the hysteresis rate (paper §IV.E).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from tailctl.config import Config
+from tailctl.ppc import scoring, trajectories
+from tailctl.ppc.pipeline import Models, Pipeline
+from tailctl.ppc.stream import StreamingSession
+
+SETTLE_S = 2.0
+#: Targets sent ahead of the current tick in every TARGET chunk (covers IKP's 10).
+CHUNK = 16
+#: Paper §IV.E reciprocating ranges: horizontal −35…20 mm, vertical −25…30 mm.
+SWEEPS = {"sweep-y": (0, -35.0, 20.0), "sweep-z": (1, -25.0, 30.0)}
+SWEEP_PERIOD_S = 4.0
+
+
+@dataclass(frozen=True)
+class Case:
+    shape: str  # circle | hexagon | square | hexagon-qs | square-qs | sweep-y | sweep-z
+    speed_mm_s: float
+    loops: int = 3
+
+
+@dataclass(frozen=True)
+class Plan:
+    """Targets for every tick of a run and the slice of ticks that is scored."""
+
+    targets: np.ndarray  # (n, 2) mm
+    scored: slice
+
+
+@dataclass(frozen=True)
+class Run:
+    where: str
+    case: Case
+    mode: str
+    ik: str
+    target: np.ndarray  # scored part, (m, 2)
+    achieved: np.ndarray
+
+    def row(self) -> dict[str, object]:
+        ry, rz = scoring.rmse_yz(self.target, self.achieved)
+        return {
+            "where": self.where, "shape": self.case.shape,
+            "speed_mm_s": round(self.case.speed_mm_s, 2), "mode": self.mode,
+            "rmse_y_mm": round(ry, 3), "rmse_z_mm": round(rz, 3),
+            "nrmse_pct": round(scoring.nrmse_pct(ry, rz), 3), "ik": self.ik,
+        }
+
+
+def _loop(shape: str, speed: float) -> np.ndarray:
+    if shape == "circle":
+        return trajectories.circle(speed_mm_s=speed)
+    if shape == "hexagon":
+        return trajectories.hexagon(speed_mm_s=speed)
+    if shape == "square":
+        return trajectories.square(speed_mm_s=speed)
+    if shape in ("hexagon-qs", "square-qs"):
+        sides = 6 if shape == "hexagon-qs" else 4
+        rotation = 0.0 if sides == 6 else 45.0
+        return trajectories.quasi_static_polygon(sides, speed_mm_s=speed, rotation_deg=rotation)
+    if shape in SWEEPS:
+        axis, lo, hi = SWEEPS[shape]
+        n = round(SWEEP_PERIOD_S / trajectories.TICK_S)
+        phase = np.arange(n) / n
+        value = lo + (hi - lo) * (1 - np.abs(2 * phase - 1))  # triangle lo → hi → lo
+        out = np.zeros((n, 2))
+        out[:, axis] = value
+        return out
+    raise ValueError(f"unknown shape {shape!r}")
+
+
+def plan(case: Case) -> Plan:
+    loop = _loop(case.shape, case.speed_mm_s)
+    settle = np.repeat(loop[:1], round(SETTLE_S / trajectories.TICK_S), axis=0)
+    loops = np.concatenate([loop] * case.loops)
+    warmup = len(loop) if case.loops > 1 else 0
+    start = len(settle) + warmup
+    return Plan(np.concatenate((settle, loops)), slice(start, len(settle) + len(loops)))
+
+
+def _ahead(targets: np.ndarray, i: int, k: int) -> np.ndarray:
+    return targets[min(i + k, len(targets) - 1)]
+
+
+# ------------------------------------------------------------------------------ FK-sim
+
+
+def fk_sim(models: Models, case: Case, mode: str, ik: str = "ik") -> Run:
+    """The mode's set-points, tick by tick, through a fresh FK stream as the simulator."""
+    fk = models.nets["fk"]
+    simulator = StreamingSession(
+        fk.session, dict(zip(fk.state_inputs, fk.state_outputs, strict=True)),
+        dict.fromkeys(fk.state_inputs, fk.state_shape), ["y"],
+    )
+    # The clip limits of the nets' training range: the simulator is not valid outside it.
+    pipeline = Pipeline(models, mode, 40.0, 210.0, ik=ik)
+    p = plan(case)
+    la = pipeline.lookahead
+    achieved = np.empty_like(p.targets)
+    for i, t in enumerate(p.targets):
+        out = pipeline.step(i, t, _ahead(p.targets, i, la))
+        (y,) = simulator.step({"x": out.p_cp.astype(np.float32).reshape(1, 1, -1)})
+        achieved[i] = y.reshape(-1)
+    return Run("fk_sim", case, mode, _ik_label(mode, ik), p.targets[p.scored],
+               achieved[p.scored])
+
+
+# ------------------------------------------------------------------------- closed loop
+
+
+def closed_loop(cfg: Config, models: Models, case: Case, mode: str, ik: str = "ik",
+                seed: int = 0) -> Run:
+    """Run the daemon in lock-step against a fresh twin, a TARGET chunk every tick.
+
+    The chunks carry the next `CHUNK` targets, as a client streaming the trajectory would;
+    the achieved point of tick i is the twin's tip when tick i starts.
+    """
+    from tailctl.control.safety import Command, State
+    from tailctl.daemon import Daemon, LockStep
+    from tailctl.sim import SimRig
+
+    pipeline = Pipeline(models, mode, cfg.limits.min_kpa, cfg.limits.max_kpa, ik=ik)
+    p = plan(case)
+    padded = np.concatenate((p.targets, np.repeat(p.targets[-1:], CHUNK, axis=0)))
+    achieved = np.empty_like(p.targets)
+    with SimRig(cfg, seed=seed) as rig:
+        daemon = Daemon(rig.cfg, rig.hardware, pipeline=pipeline)
+        steps = LockStep(daemon, rig.twin.step)
+        daemon.inputs.put_command(Command.RESUME, steps.now)
+        for i in range(len(p.targets)):
+            achieved[i] = rig.twin.tip_mm
+            daemon.inputs.put_targets(padded[i : i + CHUNK], steps.now, seq=i)
+            record = steps.tick()
+            if record.state is not State.RUN:
+                raise RuntimeError(f"daemon left RUN at tick {i}: {record.state.name} "
+                                   f"({record.reason})")
+    return Run("closed_loop", case, mode, _ik_label(mode, ik), p.targets[p.scored],
+               achieved[p.scored])
+
+
+# ------------------------------------------------------------------------------- suite
+
+NON_STATIC = ("circle", "hexagon", "square")
+SPEEDS = (60.0, 75.0, 85.0)
+QUASI_STATIC = ("hexagon-qs", "square-qs")
+MODES = ("ik-only", "ppc", "ppc-ikp", "linear", "linear-ahead")
+
+
+def suite(speeds: tuple[float, ...] = SPEEDS, loops: int = 3) -> Iterator[tuple[Case, str, str]]:
+    """(case, mode, ik) for the whole evaluation, in report order."""
+    for shape in NON_STATIC:
+        for speed in speeds:
+            case = Case(shape, speed, loops)
+            for mode in MODES:
+                yield case, mode, "ik"
+            yield case, "ik-only", "ik_gru"
+    for shape in QUASI_STATIC:
+        for mode in ("ik-only", "ppc"):
+            yield Case(shape, trajectories.QUASI_STATIC_SPEED_MM_S, 1), mode, "ik"
+    for shape in SWEEPS:
+        for mode in ("ik-only", "ppc"):
+            yield Case(shape, 2 * (SWEEPS[shape][2] - SWEEPS[shape][1]) / SWEEP_PERIOD_S,
+                       loops), mode, "ik"
+
+
+def run_suite(
+    models: Models,
+    cfg: Config | None,
+    speeds: tuple[float, ...] = SPEEDS,
+    loops: int = 3,
+    progress: Callable[[Run], None] | None = None,
+) -> list[Run]:
+    """FK-sim for every case; closed loop too when ``cfg`` is given (``--sim``).
+
+    Cases whose models are not in ``models`` (no GRU variant, no linear map) are left out.
+    """
+    runs: list[Run] = []
+    for case, mode, ik in suite(speeds, loops):
+        if models.why_not(mode, ik) is not None:
+            continue
+        here = [fk_sim(models, case, mode, ik)]
+        if cfg is not None:
+            here.append(closed_loop(cfg, models, case, mode, ik))
+        for run in here:
+            runs.append(run)
+            if progress is not None:
+                progress(run)
+    return runs
+
+
+def _ik_label(mode: str, ik: str) -> str:
+    """Which inverse net produced P_md ("" for the linear baselines)."""
+    if mode.startswith("linear"):
+        return ""
+    return "ikp" if mode == "ppc-ikp" else ik
+
+
+def hysteresis_pct(run: Run) -> float:
+    """Hysteresis rate of a sweep run (achieved vs target on the swept axis), paper §IV.E."""
+    from tailctl.sim.analysis import hysteresis_rate
+
+    axis = SWEEPS[run.case.shape][0]
+    return hysteresis_rate(run.target[:, axis], run.achieved[:, axis])

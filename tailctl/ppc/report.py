@@ -1,0 +1,149 @@
+"""The evaluation report: Markdown tables, a JSON file and target-vs-achieved plots (PNG).
+
+Tables follow the paper: Table III (RMSE Y, Z per shape, IK-only vs PPC, in FK-simulation
+and closed loop), the reduction PPC vs IK-only, the hysteresis rate of the reciprocating
+sweeps (§IV.E), IK LSTM vs GRU (§IV.D) and the two linear baselines.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tailctl.ppc import scoring
+from tailctl.ppc.evaluate import NON_STATIC, QUASI_STATIC, SWEEPS, Run, hysteresis_pct
+
+WHERE_TITLE = {"fk_sim": "FK-simulation (FK net as simulator)",
+               "closed_loop": "Closed loop on the twin (daemon, real drivers, mock buses)"}
+
+
+def _label(row: dict[str, Any]) -> str:
+    return f"{row['mode']} (GRU)" if row["ik"] == "ik_gru" else str(row["mode"])
+
+
+def reductions(runs: Sequence[Run], mode: str = "ppc") -> list[dict[str, Any]]:
+    """``mode`` vs IK-only (LSTM) per place, shape and speed, on the non-static shapes."""
+    by: dict[tuple[str, str, float], dict[str, tuple[float, float]]] = defaultdict(dict)
+    for r in runs:
+        if r.case.shape in NON_STATIC and r.ik != "ik_gru":
+            by[(r.where, r.case.shape, r.case.speed_mm_s)][r.mode] = scoring.rmse_yz(
+                r.target, r.achieved)
+    out = []
+    for (where, shape, speed), modes in by.items():
+        if "ik-only" in modes and mode in modes:
+            out.append({"where": where, "shape": shape, "speed_mm_s": speed, "mode": mode,
+                        "reduction_pct": round(scoring.reduction_pct(modes["ik-only"],
+                                                                     modes[mode]), 1)})
+    return out
+
+
+def summary(runs: Sequence[Run]) -> dict[str, Any]:
+    """Headline figures: worst PPC nRMSE, mean reductions, hysteresis rates."""
+    result: dict[str, Any] = {}
+    for where in ("fk_sim", "closed_loop"):
+        mine = [r for r in runs if r.where == where]
+        if not mine:
+            continue
+        ppc = [r.row()["nrmse_pct"] for r in mine if r.mode == "ppc" and r.case.shape in
+               NON_STATIC]
+        red = {m: [x["reduction_pct"] for x in reductions(mine, m)] for m in ("ppc", "ppc-ikp")}
+        hyst = {f"{r.case.shape} {r.mode}": round(hysteresis_pct(r), 1)
+                for r in mine if r.case.shape in SWEEPS}
+        result[where] = {
+            "ppc_nrmse_max_pct": round(max(ppc), 2) if ppc else None,
+            "ppc_reduction_mean_pct": round(float(np.mean(red["ppc"])), 1) if red["ppc"] else None,
+            "ppc_ikp_reduction_mean_pct": (round(float(np.mean(red["ppc-ikp"])), 1)
+                                           if red["ppc-ikp"] else None),
+            "hysteresis_pct": hyst,
+        }
+    return result
+
+
+def markdown(runs: Sequence[Run], bench: dict[str, Any] | None = None) -> str:
+    lines = ["# PPC evaluation", ""]
+    s = summary(runs)
+    for where, figures in s.items():
+        lines.append(f"- **{WHERE_TITLE[where]}**: worst PPC nRMSE "
+                     f"{figures['ppc_nrmse_max_pct']} % of 200 mm; mean RMSE reduction vs "
+                     f"IK-only: PPC {figures['ppc_reduction_mean_pct']} %, PPC-IKP "
+                     f"{figures['ppc_ikp_reduction_mean_pct']} %")
+    lines.append("")
+    for where in ("fk_sim", "closed_loop"):
+        rows = [r.row() for r in runs if r.where == where]
+        if not rows:
+            continue
+        lines += [f"## {WHERE_TITLE[where]}", "",
+                  "| shape | mm/s | mode | RMSE Y mm | RMSE Z mm | nRMSE % |",
+                  "|---|---:|---|---:|---:|---:|"]
+        lines += [f"| {r['shape']} | {r['speed_mm_s']:g} | {_label(r)} | {r['rmse_y_mm']:.2f} | "
+                  f"{r['rmse_z_mm']:.2f} | {r['nrmse_pct']:.2f} |" for r in rows
+                  if r["shape"] not in SWEEPS]
+        lines += ["", "Reduction of the mean (Y, Z) RMSE vs IK-only:", "",
+                  "| shape | mm/s | PPC % | PPC-IKP % |", "|---|---:|---:|---:|"]
+        mine = [r for r in runs if r.where == where]
+        red = {(x["shape"], x["speed_mm_s"], x["mode"]): x["reduction_pct"]
+               for m in ("ppc", "ppc-ikp") for x in reductions(mine, m)}
+        for shape, speed in sorted({(k[0], k[1]) for k in red}):
+            lines.append(f"| {shape} | {speed:g} | {red.get((shape, speed, 'ppc'), '–')} | "
+                         f"{red.get((shape, speed, 'ppc-ikp'), '–')} |")
+        hyst = s[where]["hysteresis_pct"]
+        if hyst:
+            lines += ["", "Hysteresis rate of the reciprocating sweeps (paper §IV.E):", ""]
+            lines += [f"- {k}: {v} %" for k, v in hyst.items()]
+        lines.append("")
+    if bench is not None:
+        lines += ["## Latency (`tailctl bench ppc`)", "", "```", json.dumps(bench), "```", ""]
+    lines += ["nRMSE = the worse axis' RMSE / 200 mm workspace. Non-static shapes: radius 60 mm; "
+              f"quasi-static: {', '.join(QUASI_STATIC)} at 15 mm/s with 1 s dwells.", ""]
+    return "\n".join(lines)
+
+
+def plot(runs: Iterable[Run], path: Path, title: str) -> Path:
+    """Target vs achieved in the Y–Z plane for the given runs (paper Fig. 6(d)/(f))."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = list(runs)
+    fig, ax = plt.subplots(figsize=(5, 5))
+    ax.plot(*runs[0].target.T, "k--", lw=1.2, label="target")
+    for r in runs:
+        ax.plot(*r.achieved.T, lw=1, label=_label(r.row()))
+    ax.set_xlabel("Y (mm)")
+    ax.set_ylabel("Z (mm)")
+    ax.set_aspect("equal")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write(runs: Sequence[Run], out: Path, bench: dict[str, Any] | None = None) -> list[Path]:
+    """eval.md, eval.json and one PNG per place and non-static shape at its middle speed."""
+    out.mkdir(parents=True, exist_ok=True)
+    rows = [r.row() for r in runs]
+    data = {"rows": rows, "reductions": reductions(runs) + reductions(runs, "ppc-ikp"),
+            "summary": summary(runs), "bench": bench}
+    written = [out / "eval.md", out / "eval.json"]
+    written[0].write_text(markdown(runs, bench))
+    written[1].write_text(json.dumps(data, indent=1) + "\n")
+    for where in ("fk_sim", "closed_loop"):
+        for shape in NON_STATIC + tuple(SWEEPS):
+            mine = [r for r in runs if r.where == where and r.case.shape == shape
+                    and r.mode in ("ik-only", "ppc", "ppc-ikp") and r.ik != "ik_gru"]
+            if not mine:
+                continue
+            speeds = sorted({r.case.speed_mm_s for r in mine})
+            speed = speeds[len(speeds) // 2]
+            chosen = [r for r in mine if r.case.speed_mm_s == speed]
+            written.append(plot(chosen, out / f"{where}_{shape}.png",
+                                f"{WHERE_TITLE[where]}\n{shape} at {speed:g} mm/s"))
+    return written
