@@ -139,6 +139,15 @@ class SensorsConfig:
 
 
 @dataclass(frozen=True)
+class ImuConfig:
+    """Optional WitMotion IMU at the tail tip (hysteresis checks, paper §IV.E)."""
+
+    device: str = "/dev/ttyUSB0"
+    baudrate: int = choice(9600, 19200, 38400, 57600, 115200, 230400, default=115200)
+    rate_hz: float = span(1.0, 1000.0, "Hz", default=100.0)
+
+
+@dataclass(frozen=True)
 class LimitsConfig:
     """Hard pressure limits (kPa abs): set-points are clamped into them, readings beyond trip."""
 
@@ -227,6 +236,7 @@ class Config:
     adc: ADCConfig = field(default_factory=ADCConfig)
     sensors: SensorsConfig = field(default_factory=SensorsConfig)
     limits: LimitsConfig = field(default_factory=LimitsConfig)
+    imu: ImuConfig = field(default_factory=ImuConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     net: NetConfig = field(default_factory=NetConfig)
