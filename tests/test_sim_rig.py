@@ -31,10 +31,13 @@ def test_inflating_channel_0_through_the_valve_bank_raises_its_sensor_reading(ri
         readings.append(rig.hardware.read().kpa)
     kpa = np.array(readings)
     assert before[0] == pytest.approx(101.3, abs=1.5)
-    assert kpa[-1, 0] > before[0] + 30.0
-    # Rising throughout (beyond sensor noise) while the valve is open; the others stay put.
+    assert kpa[-1, 0] > before[0] + 15.0
+    # Rising throughout (beyond sensor noise) while the valve is open. The shut chambers of
+    # the same segment only feel the bend squeezing or stretching them; the other segment
+    # stays at ambient.
     assert np.all(np.diff(kpa[::5, 0]) > 2.0)
-    assert np.all(np.abs(kpa[-1, 1:] - 101.3) < 3.0)
+    assert np.all(np.abs(kpa[-1, 1:5] - 101.3) < 0.5 * (kpa[-1, 0] - 101.3))
+    assert np.all(np.abs(kpa[-1, 5:] - 101.3) < 3.0)
 
 
 def test_deflate_valve_pulls_the_chamber_towards_the_vacuum(rig: SimRig):

@@ -10,8 +10,12 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from tailctl.net.client import TailClient
 
 MocapCallback = Callable[[float, float, float], None]
 
@@ -64,3 +68,16 @@ class MocapStream:
         self.captured = captured
         self.pending = deque(pending)
         self.rng.bit_generator.state = rng_state
+
+
+def mocap_datagrams(client: TailClient) -> MocapCallback:
+    """A listener that forwards every frame as a MOCAP datagram (DESIGN §4, kind 4).
+
+    Sent when the frame is delivered, stamped by the client's clock, as a mocap forwarder
+    on the lab network would: ``twin.on_mocap(mocap_datagrams(TailClient(host, port)))``.
+    """
+
+    def send(_t: float, y_mm: float, z_mm: float) -> None:
+        client.mocap([(y_mm, z_mm)])
+
+    return send

@@ -56,7 +56,11 @@ def mjcf(params: TwinParams) -> str:
     for joint in range(N_JOINTS):
         plate = _taper(params.plate_radius_proximal_m, params.plate_radius_distal_m, joint)
         pos = "0 0 0" if joint == 0 else f"{-length:g} 0 0"
-        tip = f'<site name="tip" pos="{-length:g} 0 0" size="0.004"/>' if joint == N_JOINTS - 1 else ""
+        tip = (
+            f'<site name="tip" pos="{-length:g} 0 0" size="0.004"/>'
+            if joint == N_JOINTS - 1
+            else ""
+        )
         bodies_open.append(
             f'<body name="link{joint + 1}" pos="{pos}">'
             f'<joint name="j{joint + 1}y" axis="0 1 0"/>'
@@ -74,7 +78,8 @@ def mjcf(params: TwinParams) -> str:
         )
         tendons.append(f'<fixed name="ch{channel}">{terms}</fixed>')
     motors = "".join(
-        f'<motor name="ch{channel}" tendon="ch{channel}" gear="1"/>' for channel in range(N_CHANNELS)
+        f'<motor name="ch{channel}" tendon="ch{channel}" gear="1"/>'
+        for channel in range(N_CHANNELS)
     )
     return (
         '<mujoco model="bvsr_tail">'

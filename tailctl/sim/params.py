@@ -51,18 +51,18 @@ class TwinParams:
     chamber_radius_proximal_m: float = 0.026
     chamber_radius_distal_m: float = 0.024
     # --- vertebra (per hinge: two hinges per joint, bending about Y and about Z)
-    joint_stiffness_nm_rad: float = 18.0
-    joint_damping_nms_rad: float = 0.35
+    joint_stiffness_nm_rad: float = 16.0
+    joint_damping_nms_rad: float = 4.0
     # Rotor-like inertia added to each hinge: keeps the light distal links stable at 1 kHz.
     joint_armature_kgm2: float = 1.5e-4
     # --- rate-independent hysteresis: Prandtl–Ishlinskii stop elements on every hinge.
     # Element i is an elastic-perfectly-plastic spring of stiffness weight_i · scale that
     # yields at deflection threshold_i; together they widen the pressure→pose loop.
     hysteresis_thresholds_rad: tuple[float, ...] = (0.004, 0.012, 0.03)
-    hysteresis_weights_nm_rad: tuple[float, ...] = (30.0, 16.0, 8.0)
+    hysteresis_weights_nm_rad: tuple[float, ...] = (10.0, 6.0, 3.0)
     hysteresis_scale: float = 1.0
     # --- chambers (each channel feeds 3 chambers, one per joint of its segment)
-    chamber_area_m2: float = 8.0e-4
+    chamber_area_m2: float = 2.4e-3
     chamber_volume_m3: float = 22e-6
     tube_volume_m3: float = 8e-6
     polytropic_index: float = 1.2
@@ -71,10 +71,15 @@ class TwinParams:
     supply_kpa: float = 160.0
     vacuum_kpa: float = 40.0
     ambient_kpa: float = 101.325
-    inflate_conductance_m3_spa: float = 5.2e-10
-    deflate_conductance_m3_spa: float = 5.2e-10
+    inflate_conductance_m3_spa: float = 3.0e-10
+    deflate_conductance_m3_spa: float = 3.0e-10
     critical_ratio: float = 0.3
-    leak_conductance_m3_spa: float = 1.5e-13
+    # The regulator and the pump reach the valves through shared lines and manifolds: with
+    # many valves open at once each gets less air (the paper's airflow limit above 85 mm/s).
+    supply_line_conductance_m3_spa: float = 1.1e-9
+    vacuum_line_conductance_m3_spa: float = 1.1e-9
+    manifold_volume_m3: float = 40e-6
+    leak_conductance_m3_spa: float = 5e-13
     valve_open_delay_s: float = 0.005
     valve_close_delay_s: float = 0.004
     # --- faults for hardware-in-the-loop tests

@@ -43,8 +43,11 @@ N_VALVES = 2 * N_CHANNELS
     P_OPEN_DELAY,
     P_CLOSE_DELAY,
     P_HYST_SCALE,
+    P_C_SUPPLY,
+    P_C_VACUUM,
+    P_V_MANIFOLD,
     N_SCALARS,
-) = range(15)
+) = range(18)
 
 
 @dataclass(frozen=True)
@@ -57,10 +60,12 @@ class StateLayout:
     valve_open = slice(N_CHANNELS, N_CHANNELS + N_VALVES)  # 0/1: inflate 0–9, deflate 10–19
     valve_timer = slice(N_CHANNELS + N_VALVES, N_CHANNELS + 2 * N_VALVES)  # s since command
     previous_q = slice(N_CHANNELS + 2 * N_VALVES, N_CHANNELS + 2 * N_VALVES + N_HINGES)
+    # Pa: the supply and vacuum manifolds that all inflate / all deflate valves share.
+    manifolds = slice(previous_q.stop, previous_q.stop + 2)
 
     @property
     def stops(self) -> slice:
-        start = self.previous_q.stop
+        start = self.manifolds.stop
         return slice(start, start + N_HINGES * self.n_elements)
 
     @property
@@ -85,6 +90,9 @@ def kernel_parameters(params: TwinParams) -> tuple[np.ndarray, np.ndarray, np.nd
     scalars[P_OPEN_DELAY] = params.valve_open_delay_s
     scalars[P_CLOSE_DELAY] = params.valve_close_delay_s
     scalars[P_HYST_SCALE] = params.hysteresis_scale
+    scalars[P_C_SUPPLY] = params.supply_line_conductance_m3_spa
+    scalars[P_C_VACUUM] = params.vacuum_line_conductance_m3_spa
+    scalars[P_V_MANIFOLD] = params.manifold_volume_m3
     elements = np.concatenate(
         [params.hysteresis_thresholds_rad, params.hysteresis_weights_nm_rad]
     ).astype(np.float64)
@@ -95,6 +103,7 @@ def initial_state(params: TwinParams) -> np.ndarray:
     layout = StateLayout(len(params.hysteresis_thresholds_rad))
     x = np.zeros(layout.size)
     x[layout.pressure] = params.ambient_kpa * 1e3
+    x[layout.manifolds] = (params.supply_kpa * 1e3, params.vacuum_kpa * 1e3)
     return x
 
 
@@ -141,7 +150,8 @@ def coupled_step(
     o_open = n_ch
     o_timer = o_open + n_valves
     o_q = o_timer + n_valves
-    o_stop = o_q + n_hinges
+    o_manifold = o_q + n_hinges
+    o_stop = o_manifold + 2
     n_el = elements.shape[0] // 2
 
     for v in range(n_valves):
@@ -156,8 +166,10 @@ def coupled_step(
         else:
             x[o_timer + v] = 0.0
 
-    supply = scalars[P_SUPPLY]
-    vacuum = scalars[P_VACUUM]
+    supply = x[o_manifold]
+    vacuum = x[o_manifold + 1]
+    drawn = 0.0  # kg/s taken from the supply manifold
+    sucked = 0.0  # kg/s pushed into the vacuum manifold
     ambient = scalars[P_AMBIENT]
     b = scalars[P_B]
     temp = scalars[P_T]
@@ -175,13 +187,25 @@ def coupled_step(
         p = x[k]
         m_dot = -iso6358_mass_flow(p, ambient, scalars[P_C_LEAK] * leak[chamber], b, temp)
         if x[o_open + k] > 0.5:
-            m_dot += iso6358_mass_flow(supply, p, scalars[P_C_IN], b, temp)
+            flow = iso6358_mass_flow(supply, p, scalars[P_C_IN], b, temp)
+            m_dot += flow
+            drawn += flow
         if x[o_open + n_ch + k] > 0.5:
-            m_dot -= iso6358_mass_flow(p, vacuum, scalars[P_C_OUT], b, temp)
+            flow = iso6358_mass_flow(p, vacuum, scalars[P_C_OUT], b, temp)
+            m_dot -= flow
+            sucked += flow
         # Polytropic chamber: dp/dt = n·(R·T·ṁ − p·dV/dt) / V.
         p += dt * (rt_n * m_dot - scalars[P_N] * p * area * rate) / volume
         x[k] = max(p, 1.0)
         ctrl[chamber] = (x[k] - ambient) * area
+
+    # The manifolds refill from the regulator and empty into the pump through their lines
+    # (isothermal: they are long tubes), so many valves open at once share one flow.
+    rt_over_v = R_AIR * temp / scalars[P_V_MANIFOLD]
+    fed = iso6358_mass_flow(scalars[P_SUPPLY], supply, scalars[P_C_SUPPLY], b, temp)
+    pumped = iso6358_mass_flow(vacuum, scalars[P_VACUUM], scalars[P_C_VACUUM], b, temp)
+    x[o_manifold] = max(supply + dt * rt_over_v * (fed - drawn), 1.0)
+    x[o_manifold + 1] = max(vacuum + dt * rt_over_v * (sucked - pumped), 1.0)
 
     scale = scalars[P_HYST_SCALE]
     for h in range(n_hinges):

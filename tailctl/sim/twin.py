@@ -121,7 +121,7 @@ class TailTwin:
             raise ValueError(f"step needs a finite non-negative duration, got {seconds!r}")
         self.read_valves()
         self._requested += seconds
-        end = int(math.floor(self._requested / self.dt + 1e-6))
+        end = math.floor(self._requested / self.dt + 1e-6)
         model, data = self.mech.model, self.mech.data
         qpos, qvel, ctrl, qfrc = data.qpos, data.qvel, data.ctrl, data.qfrc_applied
         site_xpos = data.site_xpos
@@ -129,7 +129,7 @@ class TailTwin:
         args = (self._x, self._command, self._scalars, self._elements, self._leak)
         plumbing, coef, dt = self._plumbing, self.mech.coef, self.dt
         while self._steps < end:
-            due = int(math.ceil(self.mocap.next_event() / dt - 1e-6))
+            due = math.ceil(self.mocap.next_event() / dt - 1e-6)
             burst = max(1, min(end, due) - self._steps)
             for _ in range(burst):
                 coupled_step(*args, plumbing, coef, qpos, qvel, ctrl, qfrc, dt)
