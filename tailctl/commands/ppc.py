@@ -88,6 +88,24 @@ def _bench(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _baseline(args: argparse.Namespace) -> int:
+    from tailctl.learn.dataset import Dataset, DatasetError
+    from tailctl.ppc.linear import fit_dataset
+
+    try:
+        ds = Dataset.load(args.data)
+    except DatasetError as exc:
+        print(f"tailctl: baseline: {exc}", file=sys.stderr)
+        return EXIT_FAULT
+    command = " ".join(["tailctl", "baseline", "--data", args.data, "--out", args.out,
+                        "--alpha", f"{args.alpha:g}"])
+    m = fit_dataset(ds, args.alpha, command=command)
+    path = m.write(Path(args.out))
+    print(f"wrote {path}: {m.n_samples} samples of {len(ds.train)} training sets, "
+          f"train RMSE {m.train_rmse['kpa']:.2f} kPa")
+    return EXIT_OK
+
+
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     ev = sub.add_parser(
         "eval", parents=[common],
@@ -106,6 +124,18 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     ev.add_argument("--loops", type=int, default=3,
                     help="loops per shape; the first is a warm-up (default 3)")
     ev.set_defaults(func=_eval)
+
+    bl = sub.add_parser(
+        "baseline", parents=[common],
+        help="fit the linear baseline (ridge target → pressures) into a models folder",
+        description="Fits the static linear inverse map of the evaluation's linear and "
+        "linear-ahead modes on the training sets of a data set (`tailctl dataset build`) and "
+        "writes <out>/linear.json beside the nets.",
+    )
+    bl.add_argument("--data", required=True, metavar="NPZ", help="data set file")
+    bl.add_argument("--out", default="models", metavar="DIR", help="models folder")
+    bl.add_argument("--alpha", type=float, default=1.0, help="ridge penalty on the slopes")
+    bl.set_defaults(func=_baseline)
 
     b = bench_group(sub).add_parser(
         "ppc", parents=[common], help="per-tick PPC latency: streaming vs 100-sample window",

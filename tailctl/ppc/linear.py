@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from tailctl.learn.dataset import Dataset
 from tailctl.learn.metadata import IKP_LOOKAHEAD, N_CHANNELS, pressure_names
 
 FORMAT = "tailctl-linear/1"
@@ -110,3 +111,15 @@ def fit_ridge(
         coef=w.tolist(), intercept=b.tolist(), alpha=float(alpha), n_samples=int(t.shape[0]),
         train_rmse={"kpa": rmse}, **info,
     )
+
+
+def fit_dataset(ds: Dataset, alpha: float = 1.0, command: str = "") -> LinearMap:
+    """The baseline on a data set's training sets (aligned T_i ↔ P_i, as the IK net)."""
+    train = [ds.sets[i] for i in ds.train]
+    if not train:
+        raise ValueError("the data set has no training sets")
+    targets = np.concatenate([s.tip for s in train])
+    pressures = np.concatenate([s.kpa for s in train])
+    data = {"fingerprint": ds.fingerprint(), "train_sets": [s.name for s in train],
+            "test_sets": [ds.sets[i].name for i in ds.test], "source": ds.source}
+    return fit_ridge(targets, pressures, alpha, data=data, command=command)

@@ -1,0 +1,124 @@
+"""Evaluation figures, runs, report and the latency benchmark's two methods."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from ppc_nets import export_set
+
+from tailctl.cli import main
+from tailctl.config import load, with_backend
+from tailctl.ppc import evaluate, report, scoring
+from tailctl.ppc.chain import FusedChain
+from tailctl.ppc.latency import WindowPPC, bench
+from tailctl.ppc.models import load_net
+from tailctl.ppc.pipeline import load_models
+from tailctl.ppc.stream import StreamingSession
+
+
+@pytest.fixture(scope="module")
+def models_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return export_set(tmp_path_factory.mktemp("models"))
+
+
+def test_rmse_per_axis_and_normalisation() -> None:
+    t = np.zeros((4, 2))
+    a = np.array([[3.0, 1.0], [-3.0, -1.0], [3.0, 1.0], [-3.0, -1.0]])
+    assert scoring.rmse_yz(t, a) == (3.0, 1.0)
+    assert scoring.nrmse_pct(3.0, 1.0) == pytest.approx(1.5)  # worse axis / 200 mm
+    assert scoring.reduction_pct((4.0, 6.0), (1.0, 1.5)) == pytest.approx(75.0)
+    with pytest.raises(ValueError, match="equal"):
+        scoring.rmse_yz(t, a[:3])
+
+
+def test_plan_holds_the_start_then_scores_all_but_the_warmup_loop() -> None:
+    case = evaluate.Case("circle", 75.0, loops=3)
+    p = evaluate.plan(case)
+    loop = len(p.targets[p.scored]) // 2
+    settle = round(evaluate.SETTLE_S / 0.02)
+    assert np.all(p.targets[:settle] == p.targets[0])
+    assert p.scored.start == settle + loop and p.scored.stop == len(p.targets)
+    np.testing.assert_allclose(np.linalg.norm(p.targets[p.scored], axis=1), 60.0)
+    sweep = evaluate.plan(evaluate.Case("sweep-z", 27.5, loops=2)).targets
+    assert sweep[:, 0].max() == 0 and sweep[:, 1].min() == -25 and sweep[:, 1].max() == 30
+
+
+def test_fk_sim_feeds_the_setpoints_to_the_fk_net(models_dir: Path) -> None:
+    models = load_models(models_dir)
+    case = evaluate.Case("square", 80.0, loops=2)
+    run = evaluate.fk_sim(models, case, "ik-only")
+    p = evaluate.plan(case)
+    ik, fk = (load_net(models_dir, n) for n in ("ik", "fk"))
+    chain = FusedChain(ik, None, None, 40.0, 210.0)
+    # Reproduce by hand: IK set-points (clipped), then FK of them from a zero state.
+    fk_stream = StreamingSession(fk.session, {"h0": "h1", "c0": "c1"},
+                                 {"h0": fk.state_shape, "c0": fk.state_shape}, ["y"])
+    out = []
+    for t in p.targets:
+        pc = chain.step(t, t).p_cp
+        out.append(fk_stream.step({"x": pc.astype(np.float32).reshape(1, 1, -1)})[0].ravel())
+    np.testing.assert_allclose(run.achieved, np.array(out)[p.scored], atol=1e-4)
+    assert run.row()["where"] == "fk_sim" and run.row()["mode"] == "ik-only"
+
+
+def test_closed_loop_run_and_report(models_dir: Path, tmp_path: Path) -> None:
+    """One closed-loop case through the daemon on the twin, then the report files."""
+    models = load_models(models_dir)
+    cfg = with_backend(load(None), "mock")
+    case = evaluate.Case("hexagon", 85.0, loops=1)
+    runs = [evaluate.closed_loop(cfg, models, case, m) for m in ("ik-only", "ppc")]
+    runs += [evaluate.fk_sim(models, case, m) for m in ("ik-only", "ppc")]
+    cl = runs[0]
+    p = evaluate.plan(case)
+    np.testing.assert_array_equal(cl.target, p.targets[p.scored])
+    # The twin moved: the achieved path is not the rest pose repeated.
+    assert np.ptp(cl.achieved, axis=0).max() > 1.0
+    row = cl.row()
+    assert set(row) >= {"where", "shape", "speed_mm_s", "mode", "rmse_y_mm", "rmse_z_mm",
+                        "nrmse_pct"}
+    assert row["where"] == "closed_loop"
+    written = report.write(runs, tmp_path / "rep")
+    names = {p.name for p in written}
+    assert {"eval.md", "eval.json", "closed_loop_hexagon.png", "fk_sim_hexagon.png"} <= names
+    data = json.loads((tmp_path / "rep" / "eval.json").read_text())
+    assert len(data["rows"]) == 4
+    red = {(r["where"], r["mode"]): r["reduction_pct"] for r in data["reductions"]}
+    ry = [scoring.rmse_yz(r.target, r.achieved) for r in runs[:2]]
+    assert red[("closed_loop", "ppc")] == pytest.approx(scoring.reduction_pct(*ry), abs=0.05)
+    assert "| hexagon | 85 | ppc |" in (tmp_path / "rep" / "eval.md").read_text()
+
+
+def test_eval_cli_json_lines(models_dir: Path, tmp_path: Path,
+                             capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["eval", "--json", "--models", str(models_dir), "--out", str(tmp_path),
+                 "--speeds", "70", "--loops", "1"])
+    assert code == 0
+    lines = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
+    assert {r["where"] for r in lines} == {"fk_sim"}
+    assert {r["shape"] for r in lines} >= {"circle", "hexagon", "square"}
+    modes = {(r["mode"], r["ik"]) for r in lines}
+    assert ("ik-only", "ik_gru") in modes and ("ppc-ikp", "ikp") in modes
+    assert not any(r["mode"].startswith("linear") for r in lines)  # no linear.json here
+
+
+def test_window_method_equals_streaming_from_zero_state(models_dir: Path) -> None:
+    """The paper's window run and 100 streamed steps from a zero state are the same PPC."""
+    nets = {n: load_net(models_dir, n) for n in ("ik", "fk", "pcomp")}
+    seq = {n: load_net(models_dir, n, "sequence") for n in ("ik", "fk", "pcomp")}
+    window = WindowPPC(seq["ik"], seq["fk"], seq["pcomp"], 40.0, 210.0)
+    stream = FusedChain(nets["ik"], nets["fk"], nets["pcomp"], 40.0, 210.0)
+    targets = evaluate.plan(evaluate.Case("circle", 75.0, 1)).targets[100:200]
+    for t in targets:
+        last = stream.step(t, t).p_cp
+    np.testing.assert_allclose(window.step(targets), last, atol=1e-4)
+
+
+def test_bench_reports_the_documented_keys(models_dir: Path) -> None:
+    figures = bench(models_dir, ticks=30, warmup=5)
+    for key in ("stream_median_us", "stream_p99_us", "window_median_us", "window_p99_us"):
+        assert figures[key] > 0
+    assert figures["ratio"] == pytest.approx(
+        figures["window_median_us"] / figures["stream_median_us"], rel=0.02)
