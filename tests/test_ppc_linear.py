@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from tailctl.ppc.linear import FILENAME, LinearMap, LinearMapError, fit_ridge
+from tailctl.learn.dataset import Dataset, SetData
+from tailctl.ppc.linear import FILENAME, LinearMap, LinearMapError, fit_dataset, fit_ridge
 
 
 def _data(n: int = 500, noise: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -84,3 +86,16 @@ def test_fit_rejects_bad_input() -> None:
     bad[3, 2] = np.inf
     with pytest.raises(ValueError, match="finite"):
         fit_ridge(t, bad)
+
+
+def test_fit_dataset_uses_only_the_training_sets() -> None:
+    t, p, w = _data(300)
+    sets = [SetData(f"s{i}", p[i * 100 : (i + 1) * 100], t[i * 100 : (i + 1) * 100],
+                    np.full((100, 10), np.nan)) for i in range(3)]
+    # The test set is wildly off the map: fitting on it would wreck the coefficients.
+    sets[2] = dataclasses.replace(sets[2], kpa=sets[2].kpa + 500.0)
+    m = fit_dataset(Dataset(sets, test=[2]), alpha=1e-9)
+    np.testing.assert_allclose(m.coef, w, atol=1e-6)
+    assert m.n_samples == 200
+    assert m.data["train_sets"] == ["s0", "s1"] and m.data["test_sets"] == ["s2"]
+    assert m.data["fingerprint"].startswith("sha256:")

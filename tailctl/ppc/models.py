@@ -197,6 +197,6 @@ def load_net(directory: str | Path, name: str, form: str = "stream") -> LoadedNe
     return LoadedNet(meta=meta, path=path, proto=proto, session=session)
 
 
-def models_dir(configured: str | None) -> Path:
+def models_dir(configured: str | Path | None) -> Path:
     """The configured models folder, or the shipped one."""
     return Path(configured).expanduser() if configured else SHIPPED_MODELS
