@@ -23,10 +23,12 @@ COMMAND_MODULES = (
     "tailctl.commands.valves",
     "tailctl.commands.sensors",
     "tailctl.commands.check",
+    "tailctl.commands.deploy",
     "tailctl.commands.learn",
     "tailctl.commands.daemon",
     "tailctl.commands.ppc",
     "tailctl.commands.sim",
+    "tailctl.commands.net",
 )
 
 

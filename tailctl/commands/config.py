@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from tailctl.cli import EXIT_OK, config_from_args
+from tailctl.cli import EXIT_OK, UsageError, config_from_args
 from tailctl.config import Config, dump, load
 
 
@@ -15,8 +15,11 @@ def _show(args: argparse.Namespace) -> int:
 
 
 def _check(args: argparse.Namespace) -> int:
-    load(args.file)
-    print(f"{args.file}: ok")
+    path = args.file or args.config
+    if path is None:
+        raise UsageError("config check needs FILE (or -c FILE)")
+    load(path)
+    print(f"{path}: ok")
     return EXIT_OK
 
 
@@ -28,6 +31,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     )
     show.add_argument("--defaults", action="store_true", help="the embedded defaults only")
     show.set_defaults(func=_show)
-    check = verbs.add_parser("check", help="validate a config file (exit 1 naming the bad key)")
-    check.add_argument("file", metavar="FILE")
+    check = verbs.add_parser(
+        "check", parents=[common], help="validate a config file (exit 1 naming the bad key)"
+    )
+    check.add_argument("file", metavar="FILE", nargs="?", help="the file (or -c FILE)")
     check.set_defaults(func=_check)
