@@ -459,7 +459,7 @@ class DeadlineLoop:
         self,
         daemon: Daemon,
         spin_s: float = SPIN_S,
-        on_overrun: Callable[[int, float, tuple[float, ...]], None] | None = None,
+        on_overrun: Callable[[int, float, float, tuple[float, ...]], None] | None = None,
         on_exit: Callable[[], None] | None = None,
     ) -> None:
         self.daemon = daemon
@@ -507,7 +507,7 @@ class DeadlineLoop:
                     stats.streak += 1
                     deadline += missed * period
                     if self.on_overrun is not None:
-                        self.on_overrun(missed, over, daemon.stages_s)
+                        self.on_overrun(missed, over, late, daemon.stages_s)
                 else:
                     stats.streak = 0
                     self._collect(deadline - end, daemon.ticks)
@@ -639,12 +639,16 @@ class Runtime:
         log.info("state", old=tr.old.name, new=tr.new.name, reason=tr.reason, t=round(tr.t, 4))
         self.notifier.status(f"{tr.new.name}: {tr.reason}")
 
-    def _on_overrun(self, missed: int, over_s: float, stages: tuple[float, ...]) -> None:
+    def _on_overrun(
+        self, missed: int, over_s: float, late_s: float, stages: tuple[float, ...]
+    ) -> None:
+        """What the tick was doing when it ran late (the stages' wall times)."""
         read, decide, write, publish = (round(s * 1e6) for s in stages)
         log.warning(
             "tick.overrun",
             skipped=missed,
             over_us=round(over_s * 1e6),
+            started_late_us=round(late_s * 1e6),
             read_us=read,
             supervise_decide_us=decide,
             write_us=write,
@@ -732,7 +736,12 @@ class Runtime:
             return 1
         self.exit_reason = self.daemon.supervisor.reason
         self.notifier.stopping(self.exit_reason)
-        log.info("daemon.stop", reason=self.exit_reason, ticks=self.daemon.ticks)
+        log.info(
+            "daemon.stop",
+            reason=self.exit_reason,
+            ticks=self.daemon.ticks,
+            valves=self.daemon.hw.valves.bits,
+        )
         return 0
 
 
