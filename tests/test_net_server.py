@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import itertools
 import queue
 import threading
 import time
@@ -12,9 +13,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from structlog.testing import capture_logs
 
-from tailctl.config import Config, ConfigError, load
+from tailctl.cli import main
+from tailctl.config import Config, ConfigError, load, to_dict
 from tailctl.net import protocol as p
 from tailctl.net.client import TailClient
 from tailctl.net.server import NetServer
@@ -25,13 +28,20 @@ KEY = b"loopback-test-key-0123456789"
 class Running:
     """A NetServer on its own asyncio loop thread, as the daemon runs it."""
 
-    def __init__(self, cfg: Config, fail_on: p.Kind | None = None, clock=time.monotonic) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        fail_on: p.Kind | None = None,
+        clock=time.monotonic,
+        status: dict[str, object] | None = None,
+    ) -> None:
         self.messages: queue.Queue[tuple[p.Message, tuple[str, int], float]] = queue.Queue()
         self.fail_on = fail_on
         self.loop = asyncio.new_event_loop()
         self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
         self.thread.start()
-        self.server = NetServer(cfg, self._on_message, status=lambda: {"tick": 42}, clock=clock)
+        reply = {"tick": 42} if status is None else status
+        self.server = NetServer(cfg, self._on_message, status=lambda: reply, clock=clock)
         with capture_logs() as self.logs:
             asyncio.run_coroutine_threadsafe(self.server.start(), self.loop).result(5)
 
@@ -42,6 +52,12 @@ class Running:
 
     def next(self) -> p.Message:
         return self.messages.get(timeout=2.0)[0]
+
+    def drain(self) -> list[p.Message]:
+        out = []
+        while not self.messages.empty():
+            out.append(self.messages.get_nowait()[0])
+        return out
 
     def stop(self) -> None:
         self.loop.call_soon_threadsafe(self.server.close)
@@ -171,3 +187,111 @@ def test_unreadable_or_short_key_file_is_a_config_error(tmp_path: Path) -> None:
     (tmp_path / "tail.key").unlink()
     with pytest.raises(ConfigError, match="cannot read"):
         NetServer(cfg, lambda *a: None)
+
+
+# ------------------------------------------------------------- tailctl send / command
+
+
+def cli_config(tmp_path: Path, cfg: Config, rate_hz: float = 500.0) -> str:
+    data = to_dict(cfg)
+    data["control"]["rate_hz"] = rate_hz
+    path = tmp_path / "tailctl.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return str(path)
+
+
+def test_command_verb_sends_the_command_and_reports_the_state(tmp_path, capsys) -> None:
+    running = Running(loopback_cfg(tmp_path), status={"state": "SAFE", "reason": "COMMAND safe"})
+    try:
+        port = str(running.server.address[1])
+        assert (
+            main(
+                ["command", "safe", "-c", cli_config(tmp_path, running.server.cfg), "--port", port]
+            )
+            == 0
+        )
+        assert running.next().body is p.Command.SAFE
+        assert "sent safe: daemon SAFE (COMMAND safe)" in capsys.readouterr().out
+    finally:
+        running.stop()
+    with pytest.raises(SystemExit):
+        main(["command", "explode"])
+
+
+def test_command_verb_fails_when_the_daemon_does_not_answer(tmp_path, capsys) -> None:
+    cfg_file = cli_config(tmp_path, loopback_cfg(tmp_path))
+    with TailClient("127.0.0.1", 9) as idle:  # a bound port that nobody answers on
+        args = [
+            "command",
+            "hold",
+            "-c",
+            cfg_file,
+            "--port",
+            str(idle.address[1]),
+            "--timeout",
+            "0.2",
+        ]
+        assert main(args) == 1
+    assert "no reply" in capsys.readouterr().err
+
+
+def test_send_circle_streams_overlapping_chunks_after_a_lead_in(tmp_path, capsys) -> None:
+    running = Running(loopback_cfg(tmp_path))
+    try:
+        cfg_file = cli_config(tmp_path, running.server.cfg)
+        port = str(running.server.address[1])
+        args = ["send", "circle", "--radius", "20", "--speed", "200", "--chunk", "5"]
+        assert main([*args, "--resume", "-c", cfg_file, "--port", port]) == 0
+        time.sleep(0.2)
+        got = running.drain()
+    finally:
+        running.stop()
+    assert got[0].body is p.Command.RESUME
+    chunks = [m.body for m in got[1:]]
+    out = capsys.readouterr().out
+    samples = int(out.split(" samples")[0].rsplit(" ", 1)[1])
+    assert f"sent {samples} TARGET datagrams" in out and len(chunks) == samples
+    assert np.allclose(chunks[0][0], (0.0, 0.0))  # lead-in starts at rest
+    assert all(len(c) == 5 for c in chunks[:-4]) and len(chunks[-1]) == 1
+    for a, b in itertools.pairwise(chunks):
+        assert np.array_equal(a[1:], b[: len(a) - 1])  # each chunk is the next one shifted
+    path = np.array([c[0] for c in chunks])
+    on_circle = np.isclose(np.hypot(path[:, 0], path[:, 1]), 20.0, atol=1e-4)
+    lead = int(np.argmax(on_circle))
+    assert lead == 50  # 20 mm at 0.4 mm per tick
+    assert on_circle[lead:].all()
+    assert np.allclose(path[-1], path[lead])  # back where the loop began
+
+
+def test_send_pressure_and_point(tmp_path) -> None:
+    running = Running(loopback_cfg(tmp_path))
+    try:
+        cfg_file = cli_config(tmp_path, running.server.cfg)
+        port = ["--port", str(running.server.address[1]), "-c", cfg_file]
+        assert main(["send", "pressure", "120", "--for", "0.05", *port]) == 0
+        assert main(["send", "point", "10", "-20", *port]) == 0
+        time.sleep(0.2)
+        got = running.drain()
+    finally:
+        running.stop()
+    pressures = [m.body for m in got if m.kind is p.Kind.PRESSURE]
+    assert len(pressures) >= 20 and all(np.all(b == 120.0) for b in pressures)
+    (point,) = [m.body for m in got if m.kind is p.Kind.TARGET]
+    assert point.tolist() == [[10.0, -20.0]]
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["send", "pressure", "120", "130"],
+        ["send", "pressure", "500"],
+        ["send", "point", "200", "0"],
+        ["send", "circle", "--radius", "100", "--centre", "40", "0"],
+        ["send", "hexagon", "--speed", "0"],
+        ["send", "square", "--chunk", "500"],
+    ],
+)
+def test_send_refuses_unusable_requests_before_sending(argv, tmp_path, capsys) -> None:
+    cfg_file = cli_config(tmp_path, loopback_cfg(tmp_path, key=False))
+    assert main([*argv, "-c", cfg_file, "--port", "9"]) == 2
+    assert capsys.readouterr().err.startswith("tailctl: ")
