@@ -167,3 +167,25 @@ def test_seq_order_tolerates_wrap() -> None:
     assert p.seq_newer(1, 0) and p.seq_newer(0, 2**32 - 1) and p.seq_newer(5, 2**32 - 3)
     assert not p.seq_newer(0, 0) and not p.seq_newer(2**32 - 1, 0) and not p.seq_newer(3, 5)
     assert not p.seq_newer(2**31, 0)
+
+
+def _hex_blocks(text: str) -> list[bytes]:
+    blocks = text.split("```")[1::2]
+    return [
+        bytes.fromhex("".join(line[6:] for line in b.strip().splitlines()))
+        for b in blocks
+        if b.strip().startswith("0000")
+    ]
+
+
+def test_the_documented_hex_dumps_are_what_the_encoder_sends() -> None:
+    from pathlib import Path
+
+    doc = (Path(__file__).parents[1] / "tailctl" / "net" / "PROTOCOL.md").read_text()
+    target, command = _hex_blocks(doc)
+    stamp = 1_700_000_000_000_000
+    signed = p.encode_samples(
+        p.Kind.TARGET, [[12.5, -30.0], [13.0, -29.5]], 1, stamp, b"0123456789abcdef"
+    )
+    assert target == signed and len(target) == 52
+    assert command == p.encode_command(p.Command.RESUME, 2, stamp + 20_000)
