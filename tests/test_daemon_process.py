@@ -104,33 +104,45 @@ def test_run_sim_reaches_setpoints_notifies_systemd_and_stops_on_sigterm(tmp_pat
     try:
         port = daemon.port()
         messages: list[str] = []
-        with TailClient("127.0.0.1", port) as client:
-            client.command(Command.RESUME)
-            stop = threading.Event()
-            sender = threading.Thread(target=_stream, args=(client, stop))
-            sender.start()
-            try:
-                end = time.monotonic() + 3.0
-                while time.monotonic() < end:
-                    with contextlib.suppress(TimeoutError):
-                        messages.append(notify.recv(4096).decode())
-                status = subprocess.run(
-                    [*TAILCTL, "status", "--json", "--port", str(port)],
-                    capture_output=True,
-                    text=True,
-                    timeout=20,
-                    check=True,
-                )
-                monitor = subprocess.run(
-                    [*TAILCTL, "monitor", "--count", "2", "--port", str(port)],
-                    capture_output=True,
-                    text=True,
-                    timeout=20,
-                    check=True,
-                )
-            finally:
-                stop.set()
-                sender.join()
+        # The CLI a person would use: resume, then re-send the set-points every tick.
+        send = subprocess.Popen(
+            [
+                *TAILCTL,
+                "send",
+                "pressure",
+                *map(str, SETPOINTS),
+                "--resume",
+                "--for",
+                "8",
+                "--port",
+                str(port),
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            end = time.monotonic() + 4.0
+            while time.monotonic() < end:
+                with contextlib.suppress(TimeoutError):
+                    messages.append(notify.recv(4096).decode())
+            status = subprocess.run(
+                [*TAILCTL, "status", "--json", "--port", str(port)],
+                capture_output=True,
+                text=True,
+                timeout=20,
+                check=True,
+            )
+            monitor = subprocess.run(
+                [*TAILCTL, "monitor", "--count", "2", "--port", str(port)],
+                capture_output=True,
+                text=True,
+                timeout=20,
+                check=True,
+            )
+        finally:
+            send.terminate()
+            send.wait(10)
     finally:
         code = daemon.finish()
         notify.close()
