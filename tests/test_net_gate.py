@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 
-from tailctl.config import Config, load
+import pytest
+
+from tailctl.config import Config, ConfigError, from_dict, load
 from tailctl.net import protocol as p
 from tailctl.net.gate import DROP_REASONS, MAX_SENDERS, Gate
 
@@ -176,3 +178,18 @@ def test_sender_table_is_bounded_and_evicts_the_stalest() -> None:
     assert g.counters()["senders"] == MAX_SENDERS
     assert g.check(target(10), ("127.0.0.1", 300), 3.5) is None  # still remembered
     assert g.check(target(10), ("127.0.0.1", 1), 3.5) is not None  # evicted, starts afresh
+
+
+@pytest.mark.parametrize(
+    ("net", "path"),
+    [
+        ({"allow": ["127.0.0.1", "nonsense"]}, "net.allow[1]"),
+        ({"telemetry": ["127.0.0.1"]}, "net.telemetry[0]"),
+        ({"telemetry": ["127.0.0.1:99999"]}, "net.telemetry[0]"),
+        ({"replay_window_ms": 0}, "net.replay_window_ms"),
+    ],
+)
+def test_bad_net_config_names_the_key(net: dict, path: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        from_dict({"net": net})
+    assert err.value.path == path

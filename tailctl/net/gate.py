@@ -99,15 +99,16 @@ class Gate:
 
     def check(self, data: bytes, source: Address, now: float) -> Message | None:
         """The accepted message, or None with the reason counted. Never raises."""
-        reason = self._reject_reason(data, source, now)
-        if isinstance(reason, str):
-            self.dropped[reason] += 1
+        verdict = self._judge(data, source, now)
+        if isinstance(verdict, str):
+            self.dropped[verdict] += 1
             return None
-        self._remember(reason, source, now)
-        self.accepted[reason.kind.name] += 1
-        return reason
+        self._remember(verdict, source, now)
+        self.accepted[verdict.kind.name] += 1
+        return verdict
 
-    def _reject_reason(self, data: bytes, source: Address, now: float) -> str | Message:
+    def _judge(self, data: bytes, source: Address, now: float) -> str | Message:
+        """The drop reason, or the message if it passes every check."""
         host = source[0]
         if self._networks and not self._is_allowed(host):
             return "not_allowed"
