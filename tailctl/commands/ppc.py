@@ -65,6 +65,28 @@ def _eval(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _demo(args: argparse.Namespace) -> int:
+    from tailctl.ppc import demo
+
+    directory = _models_path(args)
+    cfg = config_from_args(args)
+    print(f"tailctl demo: daemon on the twin, PPC mode {args.mode}, models {directory}; "
+          f"streaming {', '.join(demo.SHAPES)} at {args.speed:g} mm/s over UDP…", flush=True)
+    try:
+        results = demo.run(cfg, directory, args.mode, args.speed, args.loops, args.port)
+    except (ModelError, PipelineError) as exc:
+        print(f"tailctl: demo: {exc}", file=sys.stderr)
+        return EXIT_FAULT
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for r in results:
+        report.plot([r.run], out / f"demo_{r.run.case.shape}.png",
+                    f"tailctl demo over UDP: {r.run.case.shape} at {args.speed:g} mm/s")
+    print(demo.table(results))
+    print(f"plots: {', '.join(str(out / f'demo_{s}.png') for s in demo.SHAPES)}")
+    return EXIT_OK
+
+
 def _bench(args: argparse.Namespace) -> int:
     from tailctl.ppc.latency import bench
 
@@ -124,6 +146,22 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     ev.add_argument("--loops", type=int, default=3,
                     help="loops per shape; the first is a warm-up (default 3)")
     ev.set_defaults(func=_eval)
+
+    dm = sub.add_parser(
+        "demo", parents=[common],
+        help="the daemon on the twin with the shipped models, shapes streamed over UDP",
+        description="Starts the daemon on the digital twin (mock buses, real drivers) with "
+        "the shipped models, streams a circle, a hexagon and a square (radius 60 mm) over UDP "
+        "from the client, prints the tracking table and writes target-vs-achieved plots.",
+    )
+    dm.add_argument("--mode", default="ppc", choices=("ik-only", "ppc", "ppc-ikp", "linear",
+                                                       "linear-ahead"))
+    dm.add_argument("--speed", type=float, default=75.0, help="end-point speed, mm/s")
+    dm.add_argument("--loops", type=int, default=2, help="loops per shape (first: warm-up)")
+    dm.add_argument("--models", metavar="DIR", help="models folder (default: config, shipped)")
+    dm.add_argument("--port", type=int, help="UDP port (default: a free one)")
+    dm.add_argument("--out", default="demo-report", metavar="DIR", help="where plots go")
+    dm.set_defaults(func=_demo)
 
     bl = sub.add_parser(
         "baseline", parents=[common],
