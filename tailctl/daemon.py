@@ -69,6 +69,7 @@ NO_POINT = (math.nan, math.nan)
 # quarter at 50 Hz).
 SWITCH_INTERVAL_S = 0.0002
 SPIN_S = 300e-6
+MAX_QUEUED_COMMANDS = 256
 
 
 class SetpointPipeline(Protocol):
@@ -145,6 +146,9 @@ class Inputs:
         return True
 
     def put_command(self, command: Command, now: float) -> None:
+        if len(self.commands) >= MAX_QUEUED_COMMANDS:  # a flood between two ticks
+            self.refused["command_queue_full"] += 1
+            return
         self.commands.append((Command(command), now))
 
     def put_mocap(self, yz: tuple[float, float], now: float) -> None:
@@ -227,6 +231,8 @@ class Daemon:
         self.target: tuple[float, float] = NO_POINT
         self.latest: TickRecord | None = None
         self.stopped = False
+        self.publish_errors = 0
+        self.last_publish_error = ""
         self.stages_s: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
         # NEUTRAL (the rest pose: ambient in every chamber) holds until newer set-point input.
         self.neutral_at: float | None = None
@@ -309,7 +315,11 @@ class Daemon:
         )
         self.latest = record
         if self.on_tick is not None:
-            self.on_tick(record)
+            try:
+                self.on_tick(record)
+            except Exception as exc:  # the valves are written; a failed publish only counts
+                self.publish_errors += 1
+                self.last_publish_error = f"{type(exc).__name__}: {exc}"
         self.stages_s = (t1 - t0, t2 - t1, t3 - t2, clock() - t3)
         return record
 
@@ -682,6 +692,7 @@ class Runtime:
             "refused": dict(d.inputs.refused),
             "ppc": d.inputs.ppc_unavailable or "ready",
             "trips": d.supervisor.trips,
+            "publish_errors": d.publish_errors,
             "transitions": [
                 {"t": round(tr.t, 3), "to": tr.new.name, "reason": tr.reason[:80]}
                 for tr in list(d.supervisor.transitions)[-4:]

@@ -60,11 +60,11 @@ def test_pressure_setpoints_drive_twin_chambers_into_deadband():
 
 def test_idle_buffers_setpoints_until_resume():
     _, _, twin, daemon, steps = rig()
-    start = twin.pressures_kpa.copy()
     daemon.inputs.put_pressure(SETPOINTS, steps.now)
     records = steps.run(seconds=0.5)
     assert {r.state for r in records} == {State.IDLE} and all(r.valves == 0 for r in records)
-    assert np.allclose(twin.pressures_kpa, start, atol=0.5)
+    inflate_open, deflate_open = twin.valve_open
+    assert not inflate_open.any() and not deflate_open.any()
     daemon.inputs.put_command(Command.RESUME, steps.now)
     daemon.inputs.put_pressure(SETPOINTS, steps.now)
     record = steps.tick()
@@ -215,3 +215,40 @@ def test_lockstep_is_deterministic():
         return np.array([r.kpa for r in steps.run(ticks=30)])
 
     assert np.array_equal(run(), run())
+
+
+def test_failing_publisher_does_not_stop_control():
+    cfg = with_backend(load(None), "mock")
+    buses = mock_buses(cfg)
+    twin = TailTwin(cfg, buses)
+
+    def broken(record):
+        raise OSError("disk full")
+
+    daemon = Daemon(cfg, open_hardware(cfg, buses), on_tick=broken)
+    steps = LockStep(daemon, twin.step)
+    daemon.inputs.put_command(Command.RESUME, steps.now)
+    for _ in range(5):
+        daemon.inputs.put_pressure(SETPOINTS, steps.now)
+        record = steps.tick()
+    assert record.state is State.RUN and record.valves != 0
+    assert daemon.publish_errors == 5 and "disk full" in daemon.last_publish_error
+
+
+def test_command_flood_between_ticks_is_bounded_and_counted():
+    _, _, _, daemon, steps = rig()
+    for _ in range(300):
+        daemon.inputs.put_command(Command.HOLD, steps.now)
+    assert len(daemon.inputs.commands) == 256
+    assert daemon.inputs.refused["command_queue_full"] == 44
+    steps.tick()
+    assert not daemon.inputs.commands
+
+
+def test_pressure_chunk_is_a_plan_one_row_per_tick():
+    _, _, _, daemon, steps = rig()
+    daemon.inputs.put_command(Command.RESUME, steps.now)
+    plan = np.array([np.full(10, 100.0 + 5 * i) for i in range(3)])
+    daemon.inputs.put_pressure(plan, steps.now)
+    got = [steps.tick().setpoints[0] for _ in range(4)]
+    assert got == [100.0, 105.0, 110.0, 110.0]  # the last row holds once the plan runs out
