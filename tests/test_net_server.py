@@ -295,3 +295,17 @@ def test_send_refuses_unusable_requests_before_sending(argv, tmp_path, capsys) -
     cfg_file = cli_config(tmp_path, loopback_cfg(tmp_path, key=False))
     assert main([*argv, "-c", cfg_file, "--port", "9"]) == 2
     assert capsys.readouterr().err.startswith("tailctl: ")
+
+
+@pytest.mark.parametrize(
+    ("status", "error"),
+    [({"log": "x" * 3000}, "status too large"), ({"obj": object()}, "status not JSON")],
+)
+def test_a_status_that_cannot_be_sent_becomes_an_error_reply(tmp_path, status, error) -> None:
+    running = Running(loopback_cfg(tmp_path), status=status)
+    try:
+        with TailClient(*running.server.address, key=KEY) as tail:
+            reply = tail.status()
+        assert reply["error"] == error and running.server.internal_errors == 0
+    finally:
+        running.stop()

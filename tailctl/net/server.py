@@ -157,8 +157,9 @@ class NetServer:
         seq, stamp = next(self._seq), time.time_ns() // 1000
         try:
             data = encode_status_reply(body, seq, stamp, self.key)
-        except ProtocolError:
-            short = {"request_seq": body.get("request_seq"), "error": "status too large"}
+        except (ProtocolError, TypeError, ValueError) as exc:
+            problem = "too large" if isinstance(exc, ProtocolError) else "not JSON"
+            short = {"request_seq": body.get("request_seq"), "error": f"status {problem}"}
             data = encode_status_reply(short, seq, stamp, self.key)
         try:
             self._transport.sendto(data, destination)
