@@ -154,12 +154,17 @@ class FusedChain:
         self._stream = StreamingSession(
             open_session(self.proto.SerializeToString()), states, shapes, outs
         )
+        # Written in place each tick: no allocation on the tick path.
+        self._inputs = {"target": np.zeros((1, 1, 2), np.float32),
+                        "ik_target": np.zeros((1, 1, 2), np.float32)}
 
     def reset(self) -> None:
         self._stream.reset()
 
     def step(self, target: np.ndarray, ik_target: np.ndarray) -> TickOutput:
-        out = self._stream.step({"target": _x(target), "ik_target": _x(ik_target)})
+        self._inputs["target"][0, 0] = target
+        self._inputs["ik_target"][0, 0] = ik_target
+        out = self._stream.step(self._inputs)
         p_cp = out[0].reshape(-1).astype(np.float64)
         p_md = out[1].reshape(-1).astype(np.float64)
         t_md = out[2].reshape(-1).astype(np.float64) if self._full else _NAN2

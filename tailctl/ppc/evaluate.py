@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tailctl.config import Config
+from tailctl.config import Config, LimitsConfig
 from tailctl.ppc import scoring, trajectories
 from tailctl.ppc.pipeline import Models, Pipeline
 from tailctl.ppc.stream import StreamingSession
@@ -107,15 +107,16 @@ def _ahead(targets: np.ndarray, i: int, k: int) -> np.ndarray:
 # ------------------------------------------------------------------------------ FK-sim
 
 
-def fk_sim(models: Models, case: Case, mode: str, ik: str = "ik") -> Run:
+def fk_sim(models: Models, case: Case, mode: str, ik: str = "ik",
+           limits: LimitsConfig | None = None) -> Run:
     """The mode's set-points, tick by tick, through a fresh FK stream as the simulator."""
     fk = models.nets["fk"]
     simulator = StreamingSession(
         fk.session, dict(zip(fk.state_inputs, fk.state_outputs, strict=True)),
         dict.fromkeys(fk.state_inputs, fk.state_shape), ["y"],
     )
-    # The clip limits of the nets' training range: the simulator is not valid outside it.
-    pipeline = Pipeline(models, mode, 40.0, 210.0, ik=ik)
+    limits = limits or LimitsConfig()
+    pipeline = Pipeline(models, mode, limits.min_kpa, limits.max_kpa, ik=ik)
     p = plan(case)
     la = pipeline.lookahead
     achieved = np.empty_like(p.targets)
@@ -200,7 +201,7 @@ def run_suite(
     for case, mode, ik in suite(speeds, loops):
         if models.why_not(mode, ik) is not None:
             continue
-        here = [fk_sim(models, case, mode, ik)]
+        here = [fk_sim(models, case, mode, ik, None if cfg is None else cfg.limits)]
         if cfg is not None:
             here.append(closed_loop(cfg, models, case, mode, ik))
         for run in here:
