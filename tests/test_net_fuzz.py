@@ -10,6 +10,7 @@ relies on, or dropped under exactly one counted reason; nothing may raise.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import struct
 
@@ -59,7 +60,10 @@ def seed_datagram(rng: np.random.Generator, seq: int, stamp: int, key: bytes | N
         return p.encode_request(
             p.Kind.STATUS if rng.random() < 0.5 else p.Kind.SUBSCRIBE, seq, stamp, key
         )
-    return p.encode_status_reply({"x": int(seq)}, seq, stamp, key)
+    if rng.random() < 0.5:
+        return p.encode_status_reply({"x": int(seq)}, seq, stamp, key)
+    deep = b"[" * int(rng.integers(1, 1400))  # JSON nested past the recursion limit
+    return p.HEADER.pack(p.MAGIC, 1, p.Kind.STATUS_REPLY, len(deep), seq, stamp) + deep
 
 
 def mutate(rng: np.random.Generator, data: bytes) -> bytes:
@@ -146,6 +150,9 @@ def run_fuzz(cfg: Config, key: bytes | None, n: int, seed: int) -> Gate:
             sent.append(data)
         else:
             sent[i % 2000] = data
+        if i % 4 == 0:  # the client's side: decode alone, every kind, raises only its error
+            with contextlib.suppress(p.ProtocolError):
+                p.decode(data, key)
         msg = gate.check(data, source, now)
         if msg is not None:
             accepted += 1
@@ -179,6 +186,8 @@ def test_arbitrary_bytes_never_raise(data: bytes, source: tuple[str, int]) -> No
     for key in (None, KEY):
         cfg = make_cfg()
         gate = Gate(cfg.net, cfg.limits, key)
+        with contextlib.suppress(p.ProtocolError):
+            p.decode(data, key)
         msg = gate.check(data, source, 0.0)
         assert (msg is None) == (sum(gate.dropped.values()) == 1)
         if msg is not None:

@@ -151,6 +151,8 @@ def test_each_malformation_has_its_reason() -> None:
     flipped = bytearray(signed)
     flipped[21] ^= 0x01
     assert _reason(bytes(flipped), KEY) == "bad_tag"
+    deep = b"[" * 1400
+    assert _reason(p.HEADER.pack(b"TLCT", 1, 18, len(deep), 1, 2) + deep) == "bad_json"
     reply = p.encode_status_reply({"a": 1}, 1, 2)
     assert _reason(reply[:20] + b"[1]"[: len(reply) - 20].ljust(len(reply) - 20)) == "bad_json"
 

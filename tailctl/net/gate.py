@@ -29,7 +29,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from tailctl.config import LimitsConfig, NetConfig
-from tailctl.net.protocol import REASONS, Kind, Message, ProtocolError, decode, seq_newer
+from tailctl.net.protocol import (
+    REASONS,
+    Kind,
+    Message,
+    ProtocolError,
+    decode,
+    peek_header,
+    seq_newer,
+)
 
 DROP_REASONS = (
     "not_allowed",
@@ -113,11 +121,12 @@ class Gate:
         if self._networks and not self._is_allowed(host):
             return "not_allowed"
         try:
+            # Outbound kinds are refused before their payload (JSON for STATUS_REPLY) is parsed.
+            if peek_header(data)[0] in _OUTBOUND:
+                return "unexpected_kind"
             msg = decode(data, self.key)
         except ProtocolError as exc:
             return exc.reason
-        if msg.kind in _OUTBOUND:
-            return "unexpected_kind"
         stamps = self._hosts.get(host) if self.key is not None else None
         if stamps is not None:
             if msg.stamp_us + self._window_us < stamps.newest:

@@ -319,7 +319,7 @@ def _body(kind: Kind, count: int, payload: bytes) -> Body:
     if kind is Kind.STATUS_REPLY:
         try:
             status = json.loads(payload.decode("utf-8"))
-        except (UnicodeDecodeError, ValueError):
+        except (ValueError, RecursionError):  # RecursionError: "[[[[…" nested too deep
             raise ProtocolError("bad_json") from None
         if not isinstance(status, dict):
             raise ProtocolError("bad_json", "not an object")
