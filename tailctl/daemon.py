@@ -37,6 +37,7 @@ import asyncio
 import contextlib
 import gc
 import math
+import os
 import signal
 import sys
 import threading
@@ -478,6 +479,7 @@ class DeadlineLoop:
         self.on_exit = on_exit
         self.done = threading.Event()
         self.error: BaseException | None = None
+        self.sched = "other"
         self.thread = threading.Thread(target=self._run, name="tick", daemon=True)
 
     def start(self) -> None:
@@ -486,8 +488,19 @@ class DeadlineLoop:
     def join(self, timeout: float | None = None) -> None:
         self.thread.join(timeout)
 
+    def _realtime(self, priority: int) -> None:
+        """SCHED_FIFO for this thread only (Linux schedules threads, pid 0 = the caller)."""
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            self.sched = f"fifo:{priority}"
+        except (OSError, AttributeError) as exc:
+            self.sched = "other"
+            log.warning("tick.realtime_refused", priority=priority, error=str(exc))
+
     def _run(self) -> None:
         daemon, stats = self.daemon, self.daemon.loop
+        if daemon.cfg.control.realtime_priority:
+            self._realtime(daemon.cfg.control.realtime_priority)
         period = daemon.period
         clock, sleep = time.monotonic, time.sleep
         gc.disable()
@@ -693,6 +706,7 @@ class Runtime:
             "ppc": d.inputs.ppc_unavailable or "ready",
             "trips": d.supervisor.trips,
             "publish_errors": d.publish_errors,
+            "sched": self.loop_thread.sched,
             "transitions": [
                 {"t": round(tr.t, 3), "to": tr.new.name, "reason": tr.reason[:80]}
                 for tr in list(d.supervisor.transitions)[-4:]

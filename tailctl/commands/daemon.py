@@ -236,14 +236,19 @@ def _cpu_s() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def bench_loop(cfg: Config, seconds: float, rate_hz: float) -> dict[str, Any]:
+def bench_loop(
+    cfg: Config, seconds: float, rate_hz: float, realtime_priority: int | None = None
+) -> dict[str, Any]:
     """Run the daemon on mock buses with a local sender and subscriber; return the figures."""
     import dataclasses
 
     cfg = with_backend(cfg, "mock")
+    control = dataclasses.replace(cfg.control, rate_hz=rate_hz)
+    if realtime_priority is not None:
+        control = dataclasses.replace(control, realtime_priority=realtime_priority)
     cfg = dataclasses.replace(
         cfg,
-        control=dataclasses.replace(cfg.control, rate_hz=rate_hz),
+        control=control,
         net=dataclasses.replace(cfg.net, bind="127.0.0.1", port=0, allow=(), key_file=None),
     )
     subscriber = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -309,6 +314,7 @@ def bench_loop(cfg: Config, seconds: float, rate_hz: float) -> dict[str, Any]:
             datagrams=sender.sent,
             telemetry_received=drained,
             final_state=STATE_NAMES[int(daemon.supervisor.state)],
+            sched=runtime.loop_thread.sched,
         )
         return code
 
@@ -326,7 +332,7 @@ def _bench_loop(args: argparse.Namespace) -> int:
     if args.seconds <= 0 or not 1.0 <= args.rate <= 500.0:
         raise UsageError("--seconds must be positive and --rate within 1..500 Hz")
     logs.configure("warning", "json")
-    figures = bench_loop(config_from_args(args), args.seconds, args.rate)
+    figures = bench_loop(config_from_args(args), args.seconds, args.rate, args.realtime)
     logs.flush()
     if args.json:
         print(json.dumps(figures))
@@ -367,4 +373,10 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="one JSON object")
     p.add_argument("--rate", type=float, default=50.0, metavar="HZ")
     p.add_argument("--seconds", type=float, default=20.0, metavar="S")
+    p.add_argument(
+        "--realtime",
+        type=int,
+        metavar="PRIO",
+        help="run the tick thread SCHED_FIFO at PRIO (default: control.realtime_priority)",
+    )
     p.set_defaults(func=_bench_loop)
