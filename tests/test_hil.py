@@ -83,3 +83,14 @@ def test_hil_script_is_a_thin_wrapper(tmp_path: Path) -> None:
         .read_text()
         .startswith("# bus: PASS")
     )
+
+
+def test_hysteresis_with_the_tip_imu(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    code, out, result = run(capsys, tmp_path, "hysteresis")
+    assert code == 0, out
+    for direction in ("horizontal", "vertical"):
+        figures = result["figures"][direction]
+        assert 10.0 < figures["hysteresis_pct"] < 35.0
+        assert figures["imu_samples"] >= 0.9 * figures["imu_expected"]
+    code, out, _ = run(capsys, tmp_path, "hysteresis", "--sim-fault", "no-imu")
+    assert code == 1 and "horizontal: IMU sent 0 samples of 2400 expected" in out

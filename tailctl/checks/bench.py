@@ -75,11 +75,13 @@ def run_pressure(
     seconds: float,
     controller: ValveController | None = None,
     until_settled: bool = False,
+    observe: Callable[[float], None] | None = None,
 ) -> Trace:
     """Hold set-points (NaN: leave that channel shut) under the daemon's bang-bang controller.
 
     Any sensor fault or reading beyond the limits shuts every valve and raises `CheckAbort`.
-    With ``until_settled`` it returns as soon as every set channel is inside the deadband.
+    With ``until_settled`` it returns as soon as every set channel is inside the deadband;
+    ``observe(t)`` is called once a tick, after the valve write (to read other instruments).
     """
     cfg = bench.cfg
     controller = controller or ValveController(cfg.control, cfg.limits)
@@ -107,6 +109,8 @@ def run_pressure(
         ts.append(now - start)
         pressures.append(reading.kpa)
         decided.append([int(s) for s in states])
+        if observe is not None:
+            observe(now - start)
         if until_settled:
             active = ~np.isnan(target)
             if np.all(np.abs(reading.kpa - target)[active] <= cfg.control.deadband_kpa):
@@ -152,6 +156,7 @@ SIM_FAULTS = {
     "leak:K": "chamber K leaks (50× the normal leak)",
     "no-expander:ADDR": "the expander at ADDR (e.g. 0x21) is missing",
     "no-adc:N": "AD7606 number N does not answer on SPI",
+    "no-imu": "the tip IMU sends nothing",
 }
 
 

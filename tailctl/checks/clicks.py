@@ -28,6 +28,7 @@ def run(bench: Bench, confirm: Confirm | None = None) -> CheckResult:
     moved: dict[str, list[float]] = {}
     ambient = np.full(N_CHANNELS, cfg.sensors.ambient_kpa)
     with bench.open() as hw:
+        run_pressure(bench, hw, ambient, RESTORE_S, until_settled=True)
         for k in range(N_CHANNELS):
             for state, sign in ((ValveState.INFLATE, 1.0), (ValveState.DEFLATE, -1.0)):
                 role = state.name.lower()
@@ -44,6 +45,7 @@ def run(bench: Bench, confirm: Confirm | None = None) -> CheckResult:
                 if confirm is not None and not confirm(f"{label}: did you hear it click?"):
                     result.problems.append(f"{label}: not heard")
                 biggest = int(np.argmax(sign * delta))
+                problems = len(result.problems)
                 if biggest != k and sign * delta[biggest] >= MIN_MOVE_KPA:
                     result.problems.append(
                         f"{label} moved sensor {biggest} ({delta[biggest]:+.1f} kPa) instead of "
@@ -55,7 +57,16 @@ def run(bench: Bench, confirm: Confirm | None = None) -> CheckResult:
                         f"{label}: sensor {k} moved only {delta[k]:+.1f} kPa "
                         f"(expected {sign * MIN_MOVE_KPA:+.0f} or more): valve, tube or supply"
                     )
-                run_pressure(bench, hw, ambient, RESTORE_S, until_settled=True)
+                if len(result.problems) == problems:
+                    restore = np.full(N_CHANNELS, np.nan)
+                    restore[k] = ambient[k]
+                    run_pressure(bench, hw, restore, RESTORE_S, until_settled=True)
+                else:
+                    # The sensor can't be trusted to steer this channel back: undo open-loop.
+                    opposite = ValveState.DEFLATE if sign > 0 else ValveState.INFLATE
+                    hw.valves.set_channel(k, opposite)
+                    bench.advance(OPEN_S)
+                    hw.valves.all_off()
     result.figures["delta_kpa"] = moved
     result.passed = not result.problems
     result.summary = f"{2 * N_CHANNELS} valves clicked, {len(result.problems)} problem(s)"

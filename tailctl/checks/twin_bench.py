@@ -30,6 +30,7 @@ class TwinBench(Bench):
 
     def __init__(self, cfg: Config, faults: Sequence[str], seed: int) -> None:
         buses = mock_buses(cfg, seed=seed)
+        self.imu_silent = False
         twin_cfg, params = cfg, TwinParams()
         for fault in faults:
             kind, _, value = fault.partition(":")
@@ -48,6 +49,8 @@ class TwinBench(Bench):
                 buses.i2c.detach(int(value, 0))
             elif kind == "no-adc":
                 buses.spi[int(value)].chip = None
+            elif kind == "no-imu":
+                self.imu_silent = True
             else:
                 known = ", ".join(SIM_FAULTS)
                 raise ConfigError("--sim-fault", f"unknown fault {fault!r} (known: {known})")
@@ -68,4 +71,5 @@ class TwinBench(Bench):
 
     def imu(self) -> WitMotionIMU:
         port = MockSerialIMU(self.tip_attitude, self.cfg.imu.rate_hz, clock=lambda: self.twin.time)
+        port.silent = self.imu_silent
         return WitMotionIMU(port)

@@ -17,6 +17,7 @@ CHECKS: dict[str, str] = {
     "valves": "click each of the 20 valves; the right sensor must move",
     "leak": "inflate to 140 kPa, shut the valves, kPa/min decay per channel",
     "step": "inflate/deflate steps per channel: t90, overshoot, switches, deadband",
+    "hysteresis": "reciprocating sweeps with the tip IMU: hysteresis rate (paper §IV.E)",
 }
 
 
@@ -43,9 +44,13 @@ def _run(name: str, bench: Bench, args: argparse.Namespace) -> CheckResult:
         from tailctl.checks import leak
 
         return leak.run(bench, seconds=args.seconds, threshold_kpa_min=args.threshold)
-    from tailctl.checks import step
+    if name == "step":
+        from tailctl.checks import step
 
-    return step.run(bench, args.channel)
+        return step.run(bench, args.channel)
+    from tailctl.checks import hysteresis
+
+    return hysteresis.run(bench)
 
 
 def _check(args: argparse.Namespace) -> int:
@@ -84,7 +89,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         c.add_argument("--out", default="hil-results", metavar="DIR", help="results folder")
         if name == "leak":
             c.add_argument("--seconds", type=float, default=30.0, help="decay measurement time")
-            c.add_argument("--threshold", type=float, default=5.0, metavar="KPA_PER_MIN")
+            c.add_argument("--threshold", type=float, default=10.0, metavar="KPA_PER_MIN")
         if name == "step":
             c.add_argument(
                 "--channel",

@@ -270,13 +270,14 @@ class MockSerialIMU:
         self._start = clock()
         self._pending = bytearray()
         self.corrupt_every = 0
+        self.silent = False  # a dead IMU or a broken RX line
         self.sent = 0
         self.closed = False
 
     def _produce(self) -> None:
         # Sample n is due at start + n·period (computed, so the rate never drifts).
         due = math.floor((self._clock() - self._start) / self._period + 1e-9) + 1
-        while self.sent < due:
+        while self.sent < due and not self.silent:
             packet = bytearray(angle_packet(Attitude(*self._attitude())))
             self.sent += 1
             if self.corrupt_every and self.sent % self.corrupt_every == 0:
