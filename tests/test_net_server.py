@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import dataclasses
-import itertools
 import queue
 import threading
 import time
@@ -17,6 +17,7 @@ import yaml
 from structlog.testing import capture_logs
 
 from tailctl.cli import main
+from tailctl.commands.net import shape_path
 from tailctl.config import Config, ConfigError, load, to_dict
 from tailctl.net import protocol as p
 from tailctl.net.client import TailClient
@@ -249,18 +250,28 @@ def test_send_circle_streams_overlapping_chunks_after_a_lead_in(tmp_path, capsys
     assert got[0].body is p.Command.RESUME
     chunks = [m.body for m in got[1:]]
     out = capsys.readouterr().out
-    samples = int(out.split(" samples")[0].rsplit(" ", 1)[1])
-    assert f"sent {samples} TARGET datagrams" in out and len(chunks) == samples
-    assert np.allclose(chunks[0][0], (0.0, 0.0))  # lead-in starts at rest
-    assert all(len(c) == 5 for c in chunks[:-4]) and len(chunks[-1]) == 1
-    for a, b in itertools.pairwise(chunks):
-        assert np.array_equal(a[1:], b[: len(a) - 1])  # each chunk is the next one shifted
-    path = np.array([c[0] for c in chunks])
-    on_circle = np.isclose(np.hypot(path[:, 0], path[:, 1]), 20.0, atol=1e-4)
-    lead = int(np.argmax(on_circle))
-    assert lead == 50  # 20 mm at 0.4 mm per tick
-    assert on_circle[lead:].all()
-    assert np.allclose(path[-1], path[lead])  # back where the loop began
+    assert f"sent {len(chunks)} TARGET datagrams" in out
+    namespace = argparse.Namespace(shape="circle", radius=20.0, speed=200.0, repeat=1,
+                                   centre=(0.0, 0.0))  # fmt: skip
+    path = np.float32(shape_path(namespace, dataclasses.replace(
+        running.server.cfg, control=dataclasses.replace(running.server.cfg.control, rate_hz=500.0)
+    )))  # fmt: skip
+    assert f"{len(path)} samples" in out
+    # Lead-in from rest: 20 mm at 0.4 mm per tick, then the circle, back where it began.
+    assert np.allclose(path[0], (0.0, 0.0)) and np.allclose(np.hypot(*path[50:].T), 20.0)
+    assert np.allclose(path[-1], path[50])
+    # Every chunk is the path from some index on, indices increase (a late tick skips
+    # samples, never repeats them), and the stream ends on the last sample.
+    starts = [-1]
+    for c in chunks:
+        matches = np.flatnonzero(np.all(path == c[0], axis=1))
+        later = matches[matches > starts[-1]]
+        assert later.size, "a chunk went back along the path"
+        i = int(later[0])
+        assert np.array_equal(c, path[i : i + 5])
+        starts.append(i)
+    assert starts[1] == 0 and starts[-1] == len(path) - 1
+    assert len(chunks) > 0.5 * len(path)  # it kept up with the tick rate, mostly
 
 
 def test_send_pressure_and_point(tmp_path) -> None:

@@ -97,18 +97,28 @@ def _send_shape(args: argparse.Namespace) -> int:
     )
     with _client(args, cfg) as client:
         _resume_first(args, client)
-        sent = _stream(client, Kind.TARGET, path, cfg.control.rate_hz, chunk)
+        sent = stream_targets(client, path, cfg.control.rate_hz, chunk)
     print(f"sent {sent} TARGET datagrams")
     return EXIT_OK
 
 
-def _stream(client: TailClient, kind: Kind, rows: np.ndarray, rate_hz: float, chunk: int) -> int:
+def stream_targets(client: TailClient, rows: np.ndarray, rate_hz: float, chunk: int) -> int:
+    """On tick i send ``rows[i:i+chunk]``; returns the datagrams sent.
+
+    The sample index follows the clock, so a late tick skips samples instead of slowing the
+    shape down, and the last sample is always sent so the tail ends where the path does.
+    """
     sent = 0
-    send = client.targets if kind is Kind.TARGET else client.pressure
-    for i, _ in enumerate(paced(rate_hz, len(rows))):
-        send(rows[i : i + chunk])
+    start: float | None = None
+    for t in paced(rate_hz):
+        start = t if start is None else start
+        i = round((t - start) * rate_hz)
+        if i >= len(rows) - 1:
+            break
+        client.targets(rows[i : i + chunk])
         sent += 1
-    return sent
+    client.targets(rows[-1:])
+    return sent + 1
 
 
 def _check_chunk(chunk: int) -> int:
