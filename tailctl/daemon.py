@@ -50,7 +50,7 @@ from typing import Any, Protocol
 import numpy as np
 import structlog
 
-from tailctl.config import N_CHANNELS, Config, to_dict
+from tailctl.config import N_CHANNELS, Config, ConfigError, to_dict
 from tailctl.control.safety import Command, State, Supervisor, TickHealth, Transition
 from tailctl.control.targets import TargetBuffer
 from tailctl.control.torso import TorsoCompensation
@@ -731,7 +731,13 @@ class Runtime:
         self._done = asyncio.Event()
         for sig in (signal.SIGTERM, signal.SIGINT):
             self._aio.add_signal_handler(sig, self.daemon.inputs.request_stop, sig.name)
-        await self.server.start()
+        try:
+            await self.server.start()
+        except OSError as exc:
+            net = self.cfg.net
+            raise ConfigError(
+                "net.port", f"cannot listen on {net.bind}:{net.port}: {exc.strerror or exc}"
+            ) from exc
         self.publisher = TelemetryPublisher(
             self.cfg.net.telemetry, self.server.key, extra=self.server.subscribers
         )

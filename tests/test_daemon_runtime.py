@@ -13,8 +13,9 @@ import time
 from collections.abc import Callable
 
 import numpy as np
+import pytest
 
-from tailctl.config import Config, load, with_backend
+from tailctl.config import Config, ConfigError, load, with_backend
 from tailctl.control.safety import State
 from tailctl.daemon import Runtime
 from tailctl.hal.rig import MockBuses, mock_buses, open_hardware
@@ -211,3 +212,19 @@ def test_fuzz_running_daemon_with_100k_datagrams():
     assert all_shut(cfg, buses)
     # Whatever the set-points were, they stayed inside the limits.
     assert daemon.controller.switches.sum() > 0
+
+
+def test_port_in_use_is_a_config_error_naming_the_key():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        cfg = local_cfg()
+        cfg = dataclasses.replace(
+            cfg, net=dataclasses.replace(cfg.net, port=taken.getsockname()[1])
+        )
+        buses = mock_buses(cfg)
+        hardware = open_hardware(cfg, buses)
+        runtime = Runtime(cfg, hardware, notifier=Notifier({}))
+        with pytest.raises(ConfigError, match=r"^net\.port: cannot listen"):
+            asyncio.run(runtime.run())
+        hardware.close()
+    assert runtime.daemon.ticks == 0 and all_shut(cfg, buses)
