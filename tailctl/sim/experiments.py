@@ -209,7 +209,8 @@ class HysteresisResult:
     vertical_pct: float
     hysteresis_pct: float
     range_mm: tuple[float, float]
-    loops: dict[str, tuple[np.ndarray, np.ndarray]]  # axis → (drive kPa, displacement mm)
+    # axis → (measured drive kPa, displacement mm, rising branch of the command)
+    loops: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]
 
 
 def _sweep_pattern(direction_rad: float) -> np.ndarray:
@@ -230,29 +231,32 @@ def _sweep(
     cycles: int,
     params: TwinParams | None,
     seed: int,
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     pattern = _sweep_pattern(direction_rad)
     ambient = cfg.sensors.ambient_kpa
     with SimRig(cfg, params, seed) as rig:
         loop = TickLoop(rig)
         _settle(loop)
         t0 = rig.twin.time
+        rising = []
         for i in range(round(cycles * period_s / TICK_S)):
-            phase = (i * TICK_S / period_s) % 1.0
+            phase = (i * TICK_S / period_s + 0.25) % 1.0  # start at zero, rising
             triangle = 4.0 * phase - 1.0 if phase < 0.5 else 3.0 - 4.0 * phase
+            rising.append(phase < 0.5)
             loop.tick(setpoints=ambient + amplitude_kpa * triangle * pattern)
         a = loop.record.arrays()
-    keep = a["t"] >= t0 + period_s  # the first cycle starts from the virgin curve
+    n = len(rising)  # the sweep's ticks are the record's last n
+    t, kpa, tip = a["t"][-n:], a["kpa"][-n:], a["tip"][-n:]
+    keep = t >= t0 + period_s  # the first cycle starts from the virgin curve
     # The drive is the measured pressure projected on the sweep pattern.
-    drive = (a["kpa"][keep] - ambient) @ pattern / (pattern @ pattern)
+    drive = (kpa[keep] - ambient) @ pattern / (pattern @ pattern)
     axis = np.array([math.cos(direction_rad), math.sin(direction_rad)])
-    displacement = a["tip"][keep] @ axis
-    return drive, displacement
+    return drive, tip[keep] @ axis, np.array(rising)[keep]
 
 
 def hysteresis(
     cfg: Config,
-    amplitude_kpa: float = 20.0,
+    amplitude_kpa: float = 6.0,
     period_s: float = 8.0,
     cycles: int = 4,
     params: TwinParams | None = None,
@@ -263,8 +267,8 @@ def hysteresis(
         "horizontal": _sweep(cfg, 0.0, amplitude_kpa, period_s, cycles, params, seed),
         "vertical": _sweep(cfg, math.pi / 2, amplitude_kpa, period_s, cycles, params, seed),
     }
-    rates = {k: hysteresis_rate(u, y) for k, (u, y) in loops.items()}
-    spans = {k: float(y.max() - y.min()) for k, (_, y) in loops.items()}
+    rates = {k: hysteresis_rate(u, y, rising) for k, (u, y, rising) in loops.items()}
+    spans = {k: float(y.max() - y.min()) for k, (_, y, _) in loops.items()}
     return HysteresisResult(
         horizontal_pct=rates["horizontal"],
         vertical_pct=rates["vertical"],

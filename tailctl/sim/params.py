@@ -52,14 +52,14 @@ class TwinParams:
     chamber_radius_distal_m: float = 0.024
     # --- vertebra (per hinge: two hinges per joint, bending about Y and about Z)
     joint_stiffness_nm_rad: float = 16.0
-    joint_damping_nms_rad: float = 4.0
+    joint_damping_nms_rad: float = 4.5
     # Rotor-like inertia added to each hinge: keeps the light distal links stable at 1 kHz.
     joint_armature_kgm2: float = 1.5e-4
-    # --- rate-independent hysteresis: Prandtl–Ishlinskii stop elements on every hinge.
-    # Element i is an elastic-perfectly-plastic spring of stiffness weight_i · scale that
-    # yields at deflection threshold_i; together they widen the pressure→pose loop.
-    hysteresis_thresholds_rad: tuple[float, ...] = (0.004, 0.012, 0.03)
-    hysteresis_weights_nm_rad: tuple[float, ...] = (10.0, 6.0, 3.0)
+    # --- rate-independent hysteresis: a Prandtl–Ishlinskii operator on each chamber's gauge
+    # pressure before it becomes force: play elements of half-width threshold_i (kPa) and
+    # weight_i · scale, the rest passing straight through (weights sum to at most 1).
+    hysteresis_thresholds_kpa: tuple[float, ...] = (1.0, 3.0, 8.0)
+    hysteresis_weights: tuple[float, ...] = (0.12, 0.12, 0.12)
     hysteresis_scale: float = 1.0
     # --- chambers (each channel feeds 3 chambers, one per joint of its segment)
     chamber_area_m2: float = 2.4e-3
@@ -100,8 +100,10 @@ class TwinParams:
             raise ValueError(f"plumbing must be a permutation of 0..9, got {self.plumbing}")
         if len(self.leak_factor) != N_CHANNELS or min(self.leak_factor) < 0:
             raise ValueError("leak_factor needs 10 non-negative multipliers")
-        if len(self.hysteresis_thresholds_rad) != len(self.hysteresis_weights_nm_rad):
+        if len(self.hysteresis_thresholds_kpa) != len(self.hysteresis_weights):
             raise ValueError("hysteresis thresholds and weights must pair up")
+        if sum(self.hysteresis_weights) * self.hysteresis_scale > 1.0:
+            raise ValueError("hysteresis weights × scale must sum to at most 1")
         if not self.vacuum_kpa < self.ambient_kpa < self.supply_kpa:
             raise ValueError("need vacuum < ambient < supply pressure")
         if not 0.0 < self.critical_ratio < 1.0:

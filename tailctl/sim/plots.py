@@ -57,7 +57,7 @@ def plot_workspace(result: WorkspaceResult, path: str | Path) -> None:
 def plot_hysteresis(result: HysteresisResult, path: str | Path) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.5))
     rates = {"horizontal": result.horizontal_pct, "vertical": result.vertical_pct}
-    for ax, (name, (drive, displacement)) in zip(axes, result.loops.items(), strict=True):
+    for ax, (name, (drive, displacement, _)) in zip(axes, result.loops.items(), strict=True):
         ax.plot(drive, displacement, lw=0.8)
         ax.set_title(f"{name}: hysteresis rate {rates[name]:.1f} %")
         ax.set_xlabel("measured drive pressure (kPa)")

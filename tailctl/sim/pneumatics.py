@@ -3,9 +3,11 @@
 One call advances, by one time step: the 20 valves' dead times (a valve follows its
 command only after it has been held for the open or close delay), the 10 air lines (ISO 6358
 flow through the open valves and a leak to ambient; a polytropic chamber whose volume follows
-the channel's tendon length), the chambers' forces on the tendons, and the Prandtl–Ishlinskii
-stop elements that give the vertebrae their rate-independent hysteresis. It writes MuJoCo's
-``ctrl`` and ``qfrc_applied`` in place, so the Python loop around it only calls `mj_step`.
+the channel's tendon length), and the chambers' forces on the tendons. The force passes
+through a Prandtl–Ishlinskii operator (play elements on each chamber's gauge pressure: the
+rubber walls and the glued plates give way only after the pressure has moved by a threshold),
+which is the twin's rate-independent hysteresis; it leaves the unpressurised tail untouched.
+It writes MuJoCo's ``ctrl`` in place, so the Python loop around it only calls `mj_step`.
 
 The whole state lives in one float vector (`StateLayout`), which makes `state()`/`restore()`
 a copy and keeps the kernel's call cheap.
@@ -19,7 +21,6 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from tailctl.sim.model import N_HINGES
 from tailctl.sim.params import JOINTS_PER_SEGMENT, N_CHANNELS, TwinParams
 
 R_AIR = 287.05  # J/(kg·K)
@@ -59,18 +60,18 @@ class StateLayout:
     pressure = slice(0, N_CHANNELS)  # Pa, per air line k (valve pair k, sensor k)
     valve_open = slice(N_CHANNELS, N_CHANNELS + N_VALVES)  # 0/1: inflate 0–9, deflate 10–19
     valve_timer = slice(N_CHANNELS + N_VALVES, N_CHANNELS + 2 * N_VALVES)  # s since command
-    previous_q = slice(N_CHANNELS + 2 * N_VALVES, N_CHANNELS + 2 * N_VALVES + N_HINGES)
     # Pa: the supply and vacuum manifolds that all inflate / all deflate valves share.
-    manifolds = slice(previous_q.stop, previous_q.stop + 2)
+    manifolds = slice(N_CHANNELS + 2 * N_VALVES, N_CHANNELS + 2 * N_VALVES + 2)
 
     @property
-    def stops(self) -> slice:
+    def plays(self) -> slice:
+        """Pa: play-element outputs, n_elements per chamber channel."""
         start = self.manifolds.stop
-        return slice(start, start + N_HINGES * self.n_elements)
+        return slice(start, start + N_CHANNELS * self.n_elements)
 
     @property
     def size(self) -> int:
-        return self.stops.stop
+        return self.plays.stop
 
 
 def kernel_parameters(params: TwinParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -93,14 +94,13 @@ def kernel_parameters(params: TwinParams) -> tuple[np.ndarray, np.ndarray, np.nd
     scalars[P_C_SUPPLY] = params.supply_line_conductance_m3_spa
     scalars[P_C_VACUUM] = params.vacuum_line_conductance_m3_spa
     scalars[P_V_MANIFOLD] = params.manifold_volume_m3
-    elements = np.concatenate(
-        [params.hysteresis_thresholds_rad, params.hysteresis_weights_nm_rad]
-    ).astype(np.float64)
+    thresholds_pa = np.asarray(params.hysteresis_thresholds_kpa, dtype=np.float64) * 1e3
+    elements = np.concatenate([thresholds_pa, params.hysteresis_weights]).astype(np.float64)
     return scalars, elements, np.asarray(params.leak_factor, dtype=np.float64)
 
 
 def initial_state(params: TwinParams) -> np.ndarray:
-    layout = StateLayout(len(params.hysteresis_thresholds_rad))
+    layout = StateLayout(len(params.hysteresis_thresholds_kpa))
     x = np.zeros(layout.size)
     x[layout.pressure] = params.ambient_kpa * 1e3
     x[layout.manifolds] = (params.supply_kpa * 1e3, params.vacuum_kpa * 1e3)
@@ -140,19 +140,21 @@ def coupled_step(
     qpos: np.ndarray,
     qvel: np.ndarray,
     ctrl: np.ndarray,
-    qfrc: np.ndarray,
     dt: float,
 ) -> None:
-    """Advance valves, air lines and stop elements by ``dt``; write tendon forces and torques."""
+    """Advance valves, air lines and play elements by ``dt``; write the tendon forces."""
     n_ch = 10
     n_valves = 20
-    n_hinges = 12
+    n_hinges = coef.shape[1]
     o_open = n_ch
     o_timer = o_open + n_valves
-    o_q = o_timer + n_valves
-    o_manifold = o_q + n_hinges
-    o_stop = o_manifold + 2
+    o_manifold = o_timer + n_valves
+    o_play = o_manifold + 2
     n_el = elements.shape[0] // 2
+    scale = scalars[P_HYST_SCALE]
+    linear = 1.0
+    for e in range(n_el):
+        linear -= scale * elements[n_el + e]
 
     for v in range(n_valves):
         want = command[v]
@@ -197,7 +199,15 @@ def coupled_step(
         # Polytropic chamber: dp/dt = n·(R·T·ṁ − p·dV/dt) / V.
         p += dt * (rt_n * m_dot - scalars[P_N] * p * area * rate) / volume
         x[k] = max(p, 1.0)
-        ctrl[chamber] = (x[k] - ambient) * area
+        gauge = x[k] - ambient
+        effective = linear * gauge
+        for e in range(n_el):
+            i = o_play + chamber * n_el + e
+            half = elements[e]
+            y = min(max(x[i], gauge - half), gauge + half)
+            x[i] = y
+            effective += scale * elements[n_el + e] * y
+        ctrl[chamber] = effective * area
 
     # The manifolds refill from the regulator and empty into the pump through their lines
     # (isothermal: they are long tubes), so many valves open at once share one flow.
@@ -206,16 +216,3 @@ def coupled_step(
     pumped = iso6358_mass_flow(vacuum, scalars[P_VACUUM], scalars[P_C_VACUUM], b, temp)
     x[o_manifold] = max(supply + dt * rt_over_v * (fed - drawn), 1.0)
     x[o_manifold + 1] = max(vacuum + dt * rt_over_v * (sucked - pumped), 1.0)
-
-    scale = scalars[P_HYST_SCALE]
-    for h in range(n_hinges):
-        dq = qpos[h] - x[o_q + h]
-        x[o_q + h] = qpos[h]
-        torque = 0.0
-        for e in range(n_el):
-            i = o_stop + h * n_el + e
-            limit = elements[e]
-            s = min(max(x[i] + dq, -limit), limit)
-            x[i] = s
-            torque -= scale * elements[n_el + e] * s
-        qfrc[h] = torque

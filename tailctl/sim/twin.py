@@ -59,7 +59,7 @@ class TailTwin:
         self.params = params or TwinParams()
         self.mech = TailMechanics.build(self.params)
         self.dt = self.mech.model.opt.timestep
-        self.layout = StateLayout(len(self.params.hysteresis_thresholds_rad))
+        self.layout = StateLayout(len(self.params.hysteresis_thresholds_kpa))
         self._x = initial_state(self.params)
         self._scalars, self._elements, self._leak = kernel_parameters(self.params)
         self._plumbing = np.asarray(self.params.plumbing, dtype=np.int64)
@@ -123,7 +123,7 @@ class TailTwin:
         self._requested += seconds
         end = math.floor(self._requested / self.dt + 1e-6)
         model, data = self.mech.model, self.mech.data
-        qpos, qvel, ctrl, qfrc = data.qpos, data.qvel, data.ctrl, data.qfrc_applied
+        qpos, qvel, ctrl = data.qpos, data.qvel, data.ctrl
         site_xpos = data.site_xpos
         tip = self.mech.tip_site
         args = (self._x, self._command, self._scalars, self._elements, self._leak)
@@ -132,7 +132,7 @@ class TailTwin:
             due = math.ceil(self.mocap.next_event() / dt - 1e-6)
             burst = max(1, min(end, due) - self._steps)
             for _ in range(burst):
-                coupled_step(*args, plumbing, coef, qpos, qvel, ctrl, qfrc, dt)
+                coupled_step(*args, plumbing, coef, qpos, qvel, ctrl, dt)
                 mujoco.mj_step(model, data)
             self._steps += burst
             if self._steps >= due:
