@@ -264,6 +264,9 @@ class Daemon:
         t1 = clock()
 
         self._take_commands(now)
+        if self.inputs.stop is not None and not self.stopped:
+            sup.trip(now, self.inputs.stop)
+            self.stopped = True  # this tick shuts the valves, then the loop ends
         health = TickHealth(
             kpa=None if reading is None else reading.kpa,
             sensor_faults=() if reading is None else reading.faults,
@@ -274,7 +277,6 @@ class Daemon:
         state = sup.supervise(now, health)
         self._update_setpoints(now, state)
         state = sup.state  # a failing pipeline trips
-        estimate = self._estimate(reading)
 
         if reading is None or state in (State.INIT, State.IDLE, State.SAFE):
             states = self.controller.close_all(now)
@@ -284,15 +286,12 @@ class Daemon:
         t2 = clock()
 
         write_ok = self._write(now, states)
-        if self.inputs.stop is not None and not self.stopped:
-            sup.trip(now, self.inputs.stop)
-            write_ok = self._write(now, self.controller.close_all(now)) and write_ok
-            self.stopped = True
         written_at = time.monotonic()
         t3 = clock()
         healthy = write_ok and read_error is None
         if healthy:
             sup.bus_ok()
+        estimate = self._estimate(reading)  # telemetry only: after the write
 
         self.ticks += 1
         record = TickRecord(
