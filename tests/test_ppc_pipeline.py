@@ -181,3 +181,63 @@ def test_non_finite_target_is_an_error_not_a_setpoint(models_dir: Path) -> None:
     p = Pipeline(load_models(models_dir), "ppc", LO, HI)
     with pytest.raises(PipelineError, match="non-finite"):
         p.step(0, np.array([np.nan, 0.0]), np.array([np.nan, 0.0]))
+
+
+def test_lean_fusion_folds_the_standard_export(models_dir: Path) -> None:
+    """Normalisation and both FC layers fold away: 3 nodes a net, same set-points."""
+    from collections import Counter
+
+    from tailctl.ppc.chain import FusedChain, SeparateChain
+
+    models = load_models(models_dir)
+    ik, fk, pc = (models.nets[n] for n in ("ik", "fk", "pcomp"))
+    lean = FusedChain(ik, fk, pc, LO, HI)
+    assert lean.folded == ("ik", "fk", "pcomp")
+    ops = Counter(n.op_type for n in lean.proto.graph.node)
+    assert ops["LSTM"] == 3 and ops["MatMul"] == 3 and "Transpose" not in ops and "Div" not in ops
+    spliced = FusedChain(ik, fk, pc, LO, HI, lean=False)
+    assert len(spliced.proto.graph.node) > 3 * len(lean.proto.graph.node) // 2
+    sep = SeparateChain(ik, fk, pc, LO, HI)
+    for t in _circle(50):
+        want = sep.step(t, t).p_cp
+        np.testing.assert_allclose(lean.step(t, t).p_cp, want, atol=1e-3)
+        np.testing.assert_allclose(spliced.step(t, t).p_cp, want, atol=1e-4)
+
+
+def test_an_unknown_graph_shape_is_spliced_unchanged(models_dir: Path) -> None:
+    """A ReLU between FC1 and FC2 is not the foldable pattern: used as exported."""
+    import dataclasses
+
+    import onnx
+    from onnx import helper
+
+    from tailctl.ppc.chain import FusedChain, SeparateChain
+    from tailctl.ppc.lean import lean_net
+    from tailctl.ppc.models import open_session
+
+    models = load_models(models_dir)
+    ik = models.nets["ik"]
+    proto = onnx.ModelProto()
+    proto.CopyFrom(ik.proto)
+    nodes = list(proto.graph.node)
+    add1 = next(n for n in nodes if n.op_type == "Add")
+    mm2 = [n for n in nodes if n.op_type == "MatMul"][1]
+    relu = helper.make_node("Relu", [add1.output[0]], ["fc1_relu"])
+    mm2.input[list(mm2.input).index(add1.output[0])] = "fc1_relu"
+    del proto.graph.node[:]
+    for n in nodes:
+        proto.graph.node.append(n)
+        if n is add1:
+            proto.graph.node.append(relu)
+    relu_ik = dataclasses.replace(ik, proto=proto, session=open_session(proto.SerializeToString()))
+    assert lean_net(relu_ik) is None
+    fused = FusedChain(relu_ik, None, None, LO, HI)
+    assert fused.folded == ()
+    sep = SeparateChain(relu_ik, None, None, LO, HI)
+    plain = SeparateChain(ik, None, None, LO, HI)
+    differs = False
+    for t in _circle(20):
+        want = sep.step(t, t).p_cp
+        np.testing.assert_allclose(fused.step(t, t).p_cp, want, atol=1e-4)
+        differs |= not np.allclose(plain.step(t, t).p_cp, want, atol=1e-3)
+    assert differs  # the ReLU changed the function, and the fused graph kept it

@@ -20,6 +20,7 @@ import numpy as np
 import onnx
 from onnx import compose, helper
 
+from tailctl.ppc.lean import lean_net, lean_nodes
 from tailctl.ppc.models import LoadedNet, ModelError, open_session
 from tailctl.ppc.stream import StreamingSession
 
@@ -85,62 +86,103 @@ def _opset(nets: list[LoadedNet]) -> list[onnx.OperatorSetIdProto]:
     return list(nets[0].proto.opset_import)
 
 
+@dataclass(frozen=True)
+class _Part:
+    nodes: list[onnx.NodeProto]
+    initializers: list[onnx.TensorProto]
+    value_info: list[onnx.ValueInfoProto]
+    state_inputs: list[onnx.ValueInfoProto]
+    state_outputs: list[onnx.ValueInfoProto]
+
+
+def _part(net: LoadedNet, tag: str, x: str, lean: bool) -> _Part:
+    """One net's nodes reading ``x`` and writing ``{tag}_y``, its names prefixed by tag."""
+    folded = lean_net(net) if lean else None
+    if folded is not None:
+        ins = [f"{tag}_{n}" for n in net.state_inputs]
+        outs = [f"{tag}_{n}" for n in net.state_outputs]
+        nodes, inits = lean_nodes(folded, tag, x, ins, outs)
+        f32, shape = onnx.TensorProto.FLOAT, list(net.state_shape)
+        return _Part(nodes, inits, [],
+                     [helper.make_tensor_value_info(n, f32, shape) for n in ins],
+                     [helper.make_tensor_value_info(n, f32, shape) for n in outs])
+    g = compose.add_prefix(net.proto, f"{tag}_").graph
+    return _Part(
+        [helper.make_node("Identity", [x], [f"{tag}_x"]), *g.node], list(g.initializer),
+        list(g.value_info), [i for i in g.input if i.name != f"{tag}_x"],
+        [o for o in g.output if o.name != f"{tag}_y"],
+    )
+
+
 def fuse_graph(
-    ik: LoadedNet, fk: LoadedNet | None, pcomp: LoadedNet | None, lo: float, hi: float
+    ik: LoadedNet, fk: LoadedNet | None, pcomp: LoadedNet | None, lo: float, hi: float,
+    lean: bool = True,
 ) -> onnx.ModelProto:
-    """One graph: inputs target, ik_target, <net>_h0…; outputs p_cp, p_md[, t_md], states."""
-    nets = [n for n in (ik, fk, pcomp) if n is not None]
-    tags = ["ik", "fk", "pcomp"][: len(nets)]
-    parts = [compose.add_prefix(n.proto, f"{tag}_") for n, tag in zip(nets, tags, strict=True)]
-    vec2 = [1, 1, 2]
-    inputs = [
-        helper.make_tensor_value_info("target", onnx.TensorProto.FLOAT, vec2),
-        helper.make_tensor_value_info("ik_target", onnx.TensorProto.FLOAT, vec2),
-    ]
+    """One graph: inputs target, ik_target, <net>_h0…; outputs p_cp, p_md[, t_md], states.
+
+    ``lean`` folds each net that has the exporter's usual shape (`tailctl.ppc.lean`); other
+    nets are spliced in unchanged.
+    """
     f32 = onnx.TensorProto.FLOAT
-    # Glue before each net (its x) in graph order, then the compensation and the clip.
-    feeds = {
-        "ik": [helper.make_node("Identity", ["ik_target"], ["ik_x"])],
-        "fk": [helper.make_node("Identity", ["ik_y"], ["fk_x"])],
-        "pcomp": [helper.make_node("Sub", ["target", "fk_y"], ["pcomp_x"])],
-    }
-    full = fk is not None
-    tail = [helper.make_node("Add", ["ik_y", "pcomp_y"], ["p_sum"])] if full else []
-    tail += [
+    vec2 = [1, 1, 2]
+    full = fk is not None and pcomp is not None
+    parts = [_part(ik, "ik", "ik_target", lean)]
+    nodes = list(parts[0].nodes)
+    if full:
+        assert fk is not None and pcomp is not None
+        parts.append(_part(fk, "fk", "ik_y", lean))
+        parts.append(_part(pcomp, "pcomp", "e_t", lean))
+        nodes += parts[1].nodes
+        nodes.append(helper.make_node("Sub", ["target", "fk_y"], ["e_t"]))
+        nodes += parts[2].nodes
+        nodes.append(helper.make_node("Add", ["ik_y", "pcomp_y"], ["p_sum"]))
+    nodes += [
         helper.make_node("Clip", ["p_sum" if full else "ik_y", "lo", "hi"], ["p_cp"]),
         helper.make_node("Identity", ["ik_y"], ["p_md"]),
     ]
     outputs = [helper.make_tensor_value_info(n, f32, [1, 1, 10]) for n in ("p_cp", "p_md")]
     if full:
-        tail.append(helper.make_node("Identity", ["fk_y"], ["t_md"]))
+        nodes.append(helper.make_node("Identity", ["fk_y"], ["t_md"]))
         outputs.append(helper.make_tensor_value_info("t_md", f32, vec2))
-    nodes: list[onnx.NodeProto] = []
+    inputs = [helper.make_tensor_value_info(n, f32, vec2) for n in ("target", "ik_target")]
     initializers = [helper.make_tensor(n, f32, [], [v]) for n, v in (("lo", lo), ("hi", hi))]
     value_info: list[onnx.ValueInfoProto] = []
-    for part, tag in zip(parts, tags, strict=True):
-        g = part.graph
-        nodes.extend(feeds[tag])
-        nodes.extend(g.node)
-        initializers.extend(g.initializer)
-        value_info.extend(g.value_info)
-        inputs.extend(i for i in g.input if i.name != f"{tag}_x")
-        outputs.extend(o for o in g.output if o.name != f"{tag}_y")
-    nodes.extend(tail)
+    for part in parts:
+        initializers += part.initializers
+        value_info += part.value_info
+        inputs += part.state_inputs
+        outputs += part.state_outputs
     graph = helper.make_graph(nodes, "ppc_fused", inputs, outputs, initializers,
                               value_info=value_info)
-    model = helper.make_model(graph, opset_imports=_opset(nets))
-    model.ir_version = max(n.proto.ir_version for n in nets)
+    nets = [ik, fk, pcomp] if full else [ik]
+    model = helper.make_model(graph, opset_imports=_opset(nets))  # type: ignore[arg-type]
+    model.ir_version = max(n.proto.ir_version for n in nets if n is not None)
     onnx.checker.check_model(model)
     return model
 
 
+def _agree(a: Chain, b: Chain, ticks: int = 40) -> bool:
+    """Same set-points (to 1e-3 kPa) on a 50 mm circle from a zero state."""
+    k = np.arange(ticks) / 10
+    path = np.stack((50 * np.cos(k), 50 * np.sin(k)), axis=1)
+    ok = all(np.allclose(a.step(t, t).p_cp, b.step(t, t).p_cp, atol=1e-3) for t in path)
+    a.reset()
+    b.reset()
+    return ok
+
+
 class FusedChain:
-    """The three nets and the glue as one graph: one run() per tick."""
+    """The three nets and the glue as one graph: one run() per tick.
+
+    With ``lean`` (default) the nets are folded (`tailctl.ppc.lean`), and the folded graph is
+    used only if it reproduces the separate sessions; otherwise the graphs are fused as
+    exported.
+    """
 
     def __init__(
-        self, ik: LoadedNet, fk: LoadedNet | None, pcomp: LoadedNet | None, lo: float, hi: float
+        self, ik: LoadedNet, fk: LoadedNet | None, pcomp: LoadedNet | None, lo: float, hi: float,
+        lean: bool = True,
     ) -> None:
-        self.proto = fuse_graph(ik, fk, pcomp, lo, hi)
         states: dict[str, str] = {}
         shapes: dict[str, tuple[int, ...]] = {}
         for net, tag in zip((ik, fk, pcomp), ("ik", "fk", "pcomp"), strict=True):
@@ -151,12 +193,22 @@ class FusedChain:
                 shapes[f"{tag}_{i}"] = net.state_shape
         self._full = fk is not None
         outs = ["p_cp", "p_md", "t_md"] if self._full else ["p_cp", "p_md"]
-        self._stream = StreamingSession(
-            open_session(self.proto.SerializeToString()), states, shapes, outs
-        )
         # Written in place each tick: no allocation on the tick path.
         self._inputs = {"target": np.zeros((1, 1, 2), np.float32),
                         "ik_target": np.zeros((1, 1, 2), np.float32)}
+
+        def build(lean_graph: bool) -> tuple[onnx.ModelProto, StreamingSession]:
+            proto = fuse_graph(ik, fk, pcomp, lo, hi, lean=lean_graph)
+            session = open_session(proto.SerializeToString())
+            return proto, StreamingSession(session, states, shapes, outs)
+
+        nets = [n for n in (ik, fk, pcomp) if n is not None]
+        #: Nets whose folded form is in the graph (the rest are spliced as exported).
+        self.folded = tuple(n.name for n in nets if lean and lean_net(n) is not None)
+        self.proto, self._stream = build(bool(self.folded))
+        if self.folded and not _agree(self, SeparateChain(ik, fk, pcomp, lo, hi)):
+            self.proto, self._stream = build(False)
+            self.folded = ()
 
     def reset(self) -> None:
         self._stream.reset()
