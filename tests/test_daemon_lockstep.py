@@ -46,7 +46,7 @@ def interlock_violations(cfg: Config, buses: MockBuses) -> int:
 def test_pressure_setpoints_drive_twin_chambers_into_deadband():
     cfg, buses, twin, daemon, steps = rig()
     daemon.inputs.put_command(Command.RESUME, steps.now)
-    for _ in range(150):
+    for _ in range(200):  # the tail takes ~3 s to fill and settle
         daemon.inputs.put_pressure(SETPOINTS, steps.now)
         record = steps.tick()
     assert record.state is State.RUN
@@ -165,7 +165,7 @@ def test_vent_regulates_to_ambient_and_neutral_until_new_input():
     daemon.inputs.put_pressure(SETPOINTS, steps.now)
     assert np.allclose(steps.tick().setpoints, SETPOINTS)
     daemon.inputs.put_command(Command.VENT, steps.now)
-    records = steps.run(seconds=2.0)
+    records = steps.run(seconds=3.0)
     assert {r.state for r in records} == {State.VENT}
     assert np.all(np.abs(twin.pressures_kpa - ambient) <= cfg.control.deadband_kpa + 0.6)
 

@@ -84,6 +84,12 @@ class Daemon:
         return code
 
 
+def _settled(kpa: list[float]) -> bool:
+    """Every channel inside the deadband (1.5 kPa) plus the rig's sensor noise (0.3 kPa rms),
+    measured through the real AD7606 driver."""
+    return bool(np.all(np.abs(np.array(kpa) - SETPOINTS) <= 1.5 + 1.2))
+
+
 def _stream(client: TailClient, stop: threading.Event) -> None:
     """PRESSURE set-points at 50 Hz until ``stop``."""
     while not stop.wait(0.02):
@@ -122,10 +128,16 @@ def test_run_sim_reaches_setpoints_notifies_systemd_and_stops_on_sigterm(tmp_pat
             text=True,
         )
         try:
-            end = time.monotonic() + 4.0
-            while time.monotonic() < end:
-                with contextlib.suppress(TimeoutError):
-                    messages.append(notify.recv(4096).decode())
+            # Wait (bounded) until every chamber has settled; the tail needs ~3 s to fill.
+            with TailClient("127.0.0.1", port) as probe:
+                end = time.monotonic() + 15.0
+                while time.monotonic() < end:
+                    with contextlib.suppress(TimeoutError):
+                        messages.append(notify.recv(4096).decode())
+                    with contextlib.suppress(TimeoutError):
+                        kpa = probe.status().get("kpa")
+                        if kpa is not None and _settled(kpa):
+                            break
             status = subprocess.run(
                 [*TAILCTL, "status", "--json", "--port", str(port)],
                 capture_output=True,
@@ -149,10 +161,7 @@ def test_run_sim_reaches_setpoints_notifies_systemd_and_stops_on_sigterm(tmp_pat
 
     report = json.loads(status.stdout)
     assert report["state"] == "RUN", report
-    # Measured through the real AD7606 driver: every chamber inside the deadband (1.5 kPa)
-    # plus the sensor noise the rig adds (0.3 kPa rms).
-    error = np.abs(np.array(report["kpa"]) - SETPOINTS)
-    assert np.all(error <= 1.5 + 1.2), error
+    assert _settled(report["kpa"]), report["kpa"]
     assert report["net"]["accepted"]["PRESSURE"] > 100
     assert "state RUN" in monitor.stdout and "set-point" in monitor.stdout
 
