@@ -109,10 +109,11 @@ def stream_targets(client: TailClient, rows: np.ndarray, rate_hz: float, chunk: 
     shape down, and the last sample is always sent so the tail ends where the path does.
     """
     sent = 0
+    i = -1
     start: float | None = None
     for t in paced(rate_hz):
         start = t if start is None else start
-        i = round((t - start) * rate_hz)
+        i = max(i + 1, math.floor((t - start) * rate_hz))
         if i >= len(rows) - 1:
             break
         client.targets(rows[i : i + chunk])
