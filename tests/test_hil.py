@@ -94,3 +94,21 @@ def test_hysteresis_with_the_tip_imu(capsys: pytest.CaptureFixture[str], tmp_pat
         assert figures["imu_samples"] >= 0.9 * figures["imu_expected"]
     code, out, _ = run(capsys, tmp_path, "hysteresis", "--sim-fault", "no-imu")
     assert code == 1 and "horizontal: IMU sent 0 samples of 2400 expected" in out
+
+
+def test_timing_and_latency_on_the_daemons_loop(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    code, out, result = run(capsys, tmp_path, "timing", "--seconds", "2")
+    figures = result["figures"]
+    for key in ("lateness_p99_us", "lateness_max_us", "cpu_pct", "i2c_write_us", "spi_frame_us"):
+        assert figures[key] is not None
+    assert figures["ticks"] >= 90
+    # Scheduling lateness depends on the machine's load; nothing else may fail here.
+    assert all("lateness" in p or "overrun" in p for p in result["problems"]), out
+    assert (code == 0) == (not result["problems"])
+
+    code, out, result = run(capsys, tmp_path, "latency", "--seconds", "2")
+    assert result["figures"]["datagrams"] > 50
+    assert result["figures"]["udp_to_valve_p50_us"] < result["figures"]["period_us"]
+    assert all("UDP" in p for p in result["problems"]), out

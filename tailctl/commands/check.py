@@ -17,6 +17,8 @@ CHECKS: dict[str, str] = {
     "valves": "click each of the 20 valves; the right sensor must move",
     "leak": "inflate to 140 kPa, shut the valves, kPa/min decay per channel",
     "step": "inflate/deflate steps per channel: t90, overshoot, switches, deadband",
+    "timing": "the daemon's loop bench on these buses: lateness, transfer times, CPU, I²C clock",
+    "latency": "end to end: UDP set-point in → valve write, p50/p99",
     "hysteresis": "reciprocating sweeps with the tip IMU: hysteresis rate (paper §IV.E)",
 }
 
@@ -48,6 +50,11 @@ def _run(name: str, bench: Bench, args: argparse.Namespace) -> CheckResult:
         from tailctl.checks import step
 
         return step.run(bench, args.channel)
+    if name in ("timing", "latency"):
+        from tailctl.checks import timing
+
+        run = timing.run_timing if name == "timing" else timing.run_latency
+        return run(bench, args.seconds)
     from tailctl.checks import hysteresis
 
     return hysteresis.run(bench)
@@ -90,6 +97,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         if name == "leak":
             c.add_argument("--seconds", type=float, default=30.0, help="decay measurement time")
             c.add_argument("--threshold", type=float, default=10.0, metavar="KPA_PER_MIN")
+        if name in ("timing", "latency"):
+            c.add_argument("--seconds", type=float, default=20.0, help="loop bench duration")
         if name == "step":
             c.add_argument(
                 "--channel",

@@ -23,7 +23,7 @@ import numpy as np
 from tailctl.cli import EXIT_FAULT, EXIT_OK, UsageError, config_from_args
 from tailctl.config import N_CHANNELS, Config, with_backend
 from tailctl.daemon import Runtime, TickRecord, recording_header
-from tailctl.hal.rig import open_hardware
+from tailctl.hal.rig import Hardware, open_hardware
 from tailctl.net.protocol import STATE_NAMES, Command, Kind, encode_command, encode_samples
 from tailctl.telemetry import logs
 from tailctl.telemetry.recorder import Recorder
@@ -237,12 +237,20 @@ def _cpu_s() -> float:
 
 
 def bench_loop(
-    cfg: Config, seconds: float, rate_hz: float, realtime_priority: int | None = None
+    cfg: Config,
+    seconds: float,
+    rate_hz: float,
+    realtime_priority: int | None = None,
+    hardware: Hardware | None = None,
 ) -> dict[str, Any]:
-    """Run the daemon on mock buses with a local sender and subscriber; return the figures."""
+    """Run the daemon with a local sender and subscriber; return the figures.
+
+    On mock buses unless ``hardware`` is given (the HIL timing check passes the real rig).
+    """
     import dataclasses
 
-    cfg = with_backend(cfg, "mock")
+    if hardware is None:
+        cfg = with_backend(cfg, "mock")
     control = dataclasses.replace(cfg.control, rate_hz=rate_hz)
     if realtime_priority is not None:
         control = dataclasses.replace(control, realtime_priority=realtime_priority)
@@ -256,7 +264,8 @@ def bench_loop(
     subscriber.setblocking(False)
     listen = f"127.0.0.1:{subscriber.getsockname()[1]}"
     cfg = dataclasses.replace(cfg, net=dataclasses.replace(cfg.net, telemetry=(listen,)))
-    hardware = open_hardware(cfg)
+    if hardware is None:
+        hardware = open_hardware(cfg)
     runtime = Runtime(cfg, hardware, notifier=Notifier({}))
     daemon = runtime.daemon
     latencies: list[float] = []
