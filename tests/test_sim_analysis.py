@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tailctl.sim.analysis import enclosing_circle, hysteresis_rate, peak_speed, rise_time
+from tailctl.control.metrics import hysteresis_rate, rise_time
+from tailctl.sim.analysis import enclosing_circle, peak_speed
 
 
 def test_enclosing_circle_of_points_on_and_inside_a_known_circle():

@@ -80,7 +80,9 @@ def run(bench: Bench) -> CheckResult:
                 disp = np.array([arc_tip_displacement_mm(a, TAIL_LENGTH_MM) for a in angles[seen]])
                 u = drive_fraction(trace.kpa[seen], direction, ambient)
                 span = float(disp.max() - disp.min()) if len(disp) else 0.0
-                rate = hysteresis_rate(u, disp) if len(disp) > 10 else float("nan")
+                # Branches by the sweep command: the sign of a measured u's slope is noise.
+                rising = (trace.t[seen] / CYCLE_S) % 1.0 < 0.5
+                rate = hysteresis_rate(u, disp, rising) if len(disp) > 10 else float("nan")
                 result.figures[name] = {
                     "hysteresis_pct": round(rate, 2),
                     "range_mm": round(span, 1),

@@ -25,20 +25,23 @@ def rise_time(t: np.ndarray, y: np.ndarray, t_start: float, fraction: float = 0.
     return float(t[hits[0]] - t_start) if len(hits) else float("nan")
 
 
-def hysteresis_rate(u: np.ndarray, y: np.ndarray, bins: int = 40) -> float:
+def hysteresis_rate(
+    u: np.ndarray, y: np.ndarray, rising: np.ndarray | None = None, bins: int = 40
+) -> float:
     """Max gap between rising-input and falling-input branches of y(u) / range of y, in %.
 
-    Samples are split by the sign of du; each branch is averaged in ``bins`` bins of u, and
-    only bins that both branches visit are compared.
+    ``rising`` says which samples belong to the rising branch; give it from the command when
+    u is a noisy measurement (its sign of du would be noise), else it is the sign of du.
+    Each branch is averaged in ``bins`` bins of u; only bins both branches visit count.
     """
     u, y = np.asarray(u, dtype=float), np.asarray(y, dtype=float)
-    du = np.gradient(u)
+    up_branch = np.gradient(u) > 0 if rising is None else np.asarray(rising, dtype=bool)
     edges = np.linspace(u.min(), u.max(), bins + 1)
     which = np.clip(np.digitize(u, edges) - 1, 0, bins - 1)
     gaps = []
     for b in range(bins):
-        up = y[(which == b) & (du > 0)]
-        down = y[(which == b) & (du < 0)]
+        up = y[(which == b) & up_branch]
+        down = y[(which == b) & ~up_branch]
         if len(up) and len(down):
             gaps.append(abs(up.mean() - down.mean()))
     span = float(y.max() - y.min())

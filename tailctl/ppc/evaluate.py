@@ -220,7 +220,7 @@ def _ik_label(mode: str, ik: str) -> str:
 
 def hysteresis_pct(run: Run) -> float:
     """Hysteresis rate of a sweep run (achieved vs target on the swept axis), paper §IV.E."""
-    from tailctl.sim.analysis import hysteresis_rate
+    from tailctl.control.metrics import hysteresis_rate
 
     axis = SWEEPS[run.case.shape][0]
     return hysteresis_rate(run.target[:, axis], run.achieved[:, axis])

@@ -2,10 +2,10 @@
 
 - `enclosing_circle`: the workspace as the paper's Fig. 5(d) draws it, the smallest circle
   containing every tip position (Welzl's incremental algorithm).
-- `rise_time`: time for a step to cover a fraction (0.9) of its way from start to final value.
-- `hysteresis_rate`: paper §IV.E — the widest vertical gap between the rising and falling
-  branches of output vs. input, divided by the output range, in %.
 - `peak_speed`: the largest tip speed of a sampled trajectory.
+
+Rise time and hysteresis rate live in `tailctl.control.metrics` (the HIL checks use them on
+a Pi, where the simulator is not installed).
 """
 
 from __future__ import annotations
@@ -54,47 +54,6 @@ def enclosing_circle(points: np.ndarray, seed: int = 0) -> tuple[np.ndarray, flo
                 if outside(pts[k], centre, radius):
                     centre, radius = _circle_three(pts[i], pts[j], pts[k])
     return centre, radius
-
-
-def rise_time(t: np.ndarray, y: np.ndarray, t_start: float, fraction: float = 0.9) -> float:
-    """Seconds after ``t_start`` until ``y`` first covers ``fraction`` of its start→final way.
-
-    The final value is the mean of the last 10 % of the record; NaN if never reached.
-    """
-    t, y = np.asarray(t, dtype=float), np.asarray(y, dtype=float)
-    before = y[t <= t_start]
-    start = float(before[-1]) if len(before) else float(y[0])
-    final = float(np.mean(y[-max(1, len(y) // 10) :]))
-    level = start + fraction * (final - start)
-    after = t > t_start
-    crossed = (y - level) * np.sign(final - start) >= 0
-    hits = np.flatnonzero(after & crossed)
-    return float(t[hits[0]] - t_start) if len(hits) else float("nan")
-
-
-def hysteresis_rate(
-    u: np.ndarray, y: np.ndarray, rising: np.ndarray | None = None, bins: int = 40
-) -> float:
-    """Max gap between rising-input and falling-input branches of y(u) / range of y, in %.
-
-    ``rising`` says which samples belong to the rising branch; give it from the command when
-    u is a noisy measurement (its sign of du would be noise), else it is the sign of du.
-    Each branch is averaged in ``bins`` bins of u; only bins both branches visit count.
-    """
-    u, y = np.asarray(u, dtype=float), np.asarray(y, dtype=float)
-    up_branch = np.gradient(u) > 0 if rising is None else np.asarray(rising, dtype=bool)
-    edges = np.linspace(u.min(), u.max(), bins + 1)
-    which = np.clip(np.digitize(u, edges) - 1, 0, bins - 1)
-    gaps = []
-    for b in range(bins):
-        up = y[(which == b) & up_branch]
-        down = y[(which == b) & ~up_branch]
-        if len(up) and len(down):
-            gaps.append(abs(up.mean() - down.mean()))
-    span = float(y.max() - y.min())
-    if not gaps or span <= 0:
-        return float("nan")
-    return 100.0 * max(gaps) / span
 
 
 def peak_speed(t: np.ndarray, yz: np.ndarray) -> float:

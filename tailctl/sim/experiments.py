@@ -15,9 +15,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from tailctl.config import Config
+from tailctl.control.metrics import hysteresis_rate, rise_time
 from tailctl.control.valves import ValveController
 from tailctl.hal.valves import ValveState
-from tailctl.sim.analysis import enclosing_circle, hysteresis_rate, peak_speed, rise_time
+from tailctl.sim.analysis import enclosing_circle, peak_speed
 from tailctl.sim.params import CHAMBERS_PER_SEGMENT, N_CHANNELS, TwinParams
 from tailctl.sim.rig import SimRig
 
