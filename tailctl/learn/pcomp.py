@@ -149,7 +149,7 @@ def optimise_batch(
     ran = 0
     while ran < epochs:
         loss = per_traj().mean()
-        if float(loss) < tol:
+        if loss.item() < tol:
             break
         opt.zero_grad()
         loss.backward()

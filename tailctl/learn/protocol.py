@@ -30,14 +30,14 @@ PROTOCOLS = ("paper", "chirp", "steps")
 INFLATE, NO_ACTION, DEFLATE = 1, 0, -1
 
 # Basic states of one segment before rotation (chamber 0 first): bend away from one chamber
-# by inflating it against the opposite pair, bend towards it by the reverse, and the same
-# two moves centred between two adjacent chambers.
+# by inflating it against the opposite pair, the reverse, and a wider bend with two adjacent
+# chambers inflated against the other two, and its reverse. No two are rotations of each other.
 _BASIC = np.array(
     [
         [INFLATE, NO_ACTION, DEFLATE, DEFLATE, NO_ACTION],
         [DEFLATE, NO_ACTION, INFLATE, INFLATE, NO_ACTION],
-        [INFLATE, INFLATE, NO_ACTION, DEFLATE, NO_ACTION],
-        [DEFLATE, DEFLATE, NO_ACTION, INFLATE, NO_ACTION],
+        [INFLATE, INFLATE, NO_ACTION, DEFLATE, DEFLATE],
+        [DEFLATE, DEFLATE, NO_ACTION, INFLATE, INFLATE],
     ],
     dtype=np.int8,
 )

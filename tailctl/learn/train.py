@@ -58,7 +58,8 @@ def _streams(seqs: Sequence[Pair], length: int, rng: np.random.Generator) -> Pai
             xs.append(x[None])
             ys.append(y[None])
             continue
-        start = int(rng.integers(0, n % length + 1)) if n % length else 0
+        # A fresh cut every epoch, so stream starts (from the zero state) fall everywhere.
+        start = int(rng.integers(0, min(length, n - length + 1)))
         k = (n - start) // length
         xs.append(x[start : start + k * length].reshape(k, length, -1))
         ys.append(y[start : start + k * length].reshape(k, length, -1))

@@ -1,0 +1,113 @@
+"""Export: streaming ONNX equals the full-sequence ONNX, metadata matches the graph."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from tailctl.learn import export as ex
+from tailctl.learn.metadata import MetadataError, ModelMetadata
+from tailctl.learn.nets import TABLE_I, build
+from tailctl.learn.train import TrainConfig, fit
+from tailctl.ppc.models import load_net
+
+torch.set_num_threads(1)
+
+
+def _synthetic(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A lagged nonlinear pressure → tip response, so the net has memory to learn."""
+    kpa = 101 + np.cumsum(rng.normal(0, 2, (n, 10)), axis=0).clip(-50, 50)
+    w = rng.normal(0, 0.3, (10, 2))
+    tip = np.zeros((n, 2))
+    for i in range(1, n):
+        tip[i] = 0.8 * tip[i - 1] + 0.2 * np.tanh((kpa[i] - 101) / 30) @ w * 40
+    return kpa, tip
+
+
+@pytest.fixture(scope="module")
+def small_fk():
+    rng = np.random.default_rng(0)
+    x, y = _synthetic(1200, rng)
+    spec = dataclasses.replace(TABLE_I["fk"], hidden=12, fc1=10)
+    torch.manual_seed(0)
+    net = build("fk", x, y, spec)
+    fit(net, [(x[:1000], y[:1000])], [(x[1000:], y[1000:])],
+        TrainConfig(max_epochs=2, stream_ticks=200, window_ticks=50, batch=4),
+        log=lambda _m: None)
+    return net, x[1000:]
+
+
+@pytest.fixture(scope="module")
+def exported(small_fk, tmp_path_factory):
+    net, x_test = small_fk
+    out = tmp_path_factory.mktemp("models")
+    meta = ex.export(net, "fk", out, x_test[:50], {"fingerprint": "sha256:test"},
+                     {"y_mm": 1.0, "z_mm": 1.0}, [{"y_mm": 2.0, "z_mm": 3.0}], "tailctl test")
+    return out, meta, x_test
+
+
+def test_streaming_onnx_equals_sequence_onnx_over_a_sequence(exported):
+    out, meta, x_test = exported
+    hidden = meta.hidden
+    stream = ex.run_stream(ex._session(out / "fk.onnx"), x_test, hidden)
+    whole = ex.run_sequence(ex._session(out / "fk.seq.onnx"), x_test, hidden)
+    assert stream.shape == whole.shape == (200, 2)
+    assert np.max(np.abs(stream - whole)) <= 1e-4
+    # The carried state matters: every tick from the zero state gives something else.
+    seq = ex._session(out / "fk.seq.onnx")
+    stateless = np.concatenate([ex.run_sequence(seq, row[None], hidden) for row in x_test])
+    assert np.max(np.abs(stateless - whole)) > 1e-2
+
+
+def test_metadata_describes_the_graph_and_the_runtime_accepts_it(exported):
+    out, meta, _ = exported
+    back = ModelMetadata.read(out / "fk.json")
+    assert back == meta
+    assert back.test_rmse == {"y_mm": 2.0, "z_mm": 3.0}
+    assert back.onnx["stream_inputs"] == ["x", "h0", "c0"]
+    back.check_files(out)
+    loaded = load_net(out, "fk")
+    assert loaded.state_shape == (1, 1, 12)
+
+
+def test_corrupted_metadata_is_rejected_with_the_file_name(exported, tmp_path):
+    out, _, _ = exported
+    d = json.loads((out / "fk.json").read_text())
+    d["normalisation"]["input_std"] = d["normalisation"]["input_std"][:3]
+    bad = tmp_path / "fk.json"
+    bad.write_text(json.dumps(d))
+    with pytest.raises(MetadataError, match="input_std"):
+        ModelMetadata.read(bad)
+
+
+def test_export_verification_catches_a_graph_that_differs(small_fk, tmp_path):
+    net, x_test = small_fk
+    ex._export(net, tmp_path / "a.onnx", 1)
+    ex._export(net, tmp_path / "a.seq.onnx", None)
+    with torch.no_grad():
+        net.fc2.bias += 0.01  # the torch net moves on, the files do not
+    try:
+        with pytest.raises(ex.ExportError, match="differs"):
+            ex.verify(net, tmp_path / "a.onnx", tmp_path / "a.seq.onnx", x_test[:20])
+    finally:
+        with torch.no_grad():
+            net.fc2.bias -= 0.01
+
+
+def test_gru_exports_with_hidden_state_only(tmp_path):
+    rng = np.random.default_rng(1)
+    kpa, tip = _synthetic(300, rng)
+    spec = dataclasses.replace(TABLE_I["ik_gru"], hidden=6, fc1=5)
+    net = build("ik_gru", tip, kpa, spec)
+    meta = ex.export(net, "ik_gru", tmp_path, tip[:30], {"fingerprint": "x"}, {"kpa": 1.0},
+                     [{"kpa": 1.0}], "tailctl test")
+    assert meta.onnx["stream_inputs"] == ["x", "h0"]
+    sess = ex._session(tmp_path / "ik_gru.onnx")
+    assert [i.name for i in sess.get_inputs()] == ["x", "h0"]
+    a = ex.run_stream(sess, tip[:40], 6)
+    b = ex.run_sequence(ex._session(tmp_path / "ik_gru.seq.onnx"), tip[:40], 6)
+    assert np.max(np.abs(a - b)) <= 1e-4
