@@ -10,13 +10,13 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from types import TracebackType
 
 import numpy as np
 
 from tailctl.config import Config, LineConfig
 from tailctl.hal.ad7606 import AD7606
 from tailctl.hal.bus import I2CBus, SPIBus
+from tailctl.hal.closing import Closing
 from tailctl.hal.lines import ExpanderPinLine, GpiodLine, Line, NoLine
 from tailctl.hal.mock import MockAD7606, MockI2CBus, MockLine, MockPCF8575, MockSPIBus
 from tailctl.hal.pcf8575 import PCF8575
@@ -109,7 +109,7 @@ def mock_buses(cfg: Config, seed: int = 0) -> MockBuses:
 GpioFactory = Callable[[str, LineConfig], Line]
 
 
-class Hardware:
+class Hardware(Closing):
     """Valves, ADCs and sensors of one rig, opened with every valve off."""
 
     def __init__(
@@ -180,17 +180,6 @@ class Hardware:
             self._open = False
             self.adc.close()
             self.i2c.close()
-
-    def __enter__(self) -> Hardware:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
 
 @dataclass

@@ -21,6 +21,7 @@ All functions are pure; randomness only comes from the ``numpy.random.Generator`
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 
@@ -125,28 +126,10 @@ def polygon(
     return _closed_polyline_at(vertices, perimeter * np.arange(n * repeat) / n)
 
 
-def hexagon(
-    radius_mm: float = DEFAULT_RADIUS_MM,
-    speed_mm_s: float = DEFAULT_SPEED_MM_S,
-    period_s: float = TICK_S,
-    centre: Point = (0.0, 0.0),
-    repeat: int = 1,
-    rotation_deg: float = 0.0,
-) -> np.ndarray:
-    """Hexagon with a vertex on +Y (flat top and bottom edges)."""
-    return polygon(6, radius_mm, speed_mm_s, period_s, centre, repeat, rotation_deg)
-
-
-def square(
-    radius_mm: float = DEFAULT_RADIUS_MM,
-    speed_mm_s: float = DEFAULT_SPEED_MM_S,
-    period_s: float = TICK_S,
-    centre: Point = (0.0, 0.0),
-    repeat: int = 1,
-    rotation_deg: float = 45.0,
-) -> np.ndarray:
-    """Square with edges parallel to the axes (vertices at 45°, 135°, …) by default."""
-    return polygon(4, radius_mm, speed_mm_s, period_s, centre, repeat, rotation_deg)
+# A hexagon has a vertex on +Y (flat top and bottom edges); a square's edges are parallel to
+# the axes (vertices at 45°, 135°, …).
+hexagon = functools.partial(polygon, 6)
+square = functools.partial(polygon, 4, rotation_deg=45.0)
 
 
 def line(start: Point, end: Point, speed_mm_s: float, period_s: float = TICK_S) -> np.ndarray:

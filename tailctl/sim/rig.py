@@ -6,15 +6,14 @@ that the Pi opens, talking byte-accurately to emulated chips whose other side is
 
 from __future__ import annotations
 
-from types import TracebackType
-
 from tailctl.config import Config, with_backend
+from tailctl.hal.closing import Closing
 from tailctl.hal.rig import Hardware, MockBuses, mock_buses, open_hardware
 from tailctl.sim.params import TwinParams
 from tailctl.sim.twin import TailTwin
 
 
-class SimRig:
+class SimRig(Closing):
     """``mock_buses(cfg)`` + `TailTwin` + ``open_hardware(cfg, mock=buses)`` (valves off)."""
 
     def __init__(self, cfg: Config, params: TwinParams | None = None, seed: int = 0) -> None:
@@ -25,14 +24,3 @@ class SimRig:
 
     def close(self) -> None:
         self.hardware.close()
-
-    def __enter__(self) -> SimRig:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
