@@ -386,6 +386,6 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         "--realtime",
         type=int,
         metavar="PRIO",
-        help="run the tick thread SCHED_FIFO at PRIO (default: control.realtime_priority)",
+        help="SCHED_FIFO priority of the tick thread, 0 = off (default: control.realtime_priority)",
     )
     p.set_defaults(func=_bench_loop)
