@@ -38,7 +38,9 @@ def test_record_dataset_train_export_on_the_twin(tmp_path, capsys):
     assert main(["dataset", "build", str(rec), "--out", str(data), "--test-sets", "1"]) == 0
     ds = Dataset.load(data)
     assert ds.train == [0, 1, 2] and ds.test == [3]
-    assert all(0.0 <= s.latency_s <= 0.3 for s in ds.sets)
+    # The twin declares its camera latency; the cross-correlation lag adds the tail's response.
+    assert all(s.latency_s == 0.010 for s in ds.sets)
+    assert all(0.0 < s.xcorr_lag_s <= 0.3 for s in ds.sets)
 
     assert main(["train", "all", "--data", str(data), "--run", str(run), "--models",
                  str(models), "--hidden", "8", "--fc1", "8", "--max-epochs", "2",

@@ -95,12 +95,20 @@ def _dataset_build(args: argparse.Namespace) -> int:
                                and not d.name.endswith(".partial"))
         if not dirs:
             raise UsageError(f"dataset build: no recordings in {[str(s) for s in sources]}")
-        latency = None if args.mocap_latency == "auto" else float(args.mocap_latency) / 1e3
+        latency: str | float = args.mocap_latency
+        if latency not in dsmod.LATENCY_MODES:
+            try:
+                latency = float(latency) / 1e3
+            except ValueError:
+                raise UsageError(f"--mocap-latency {latency!r}: give ms or one of "
+                                 f"{dsmod.LATENCY_MODES}") from None
         ds = dsmod.from_recordings(dirs, args.test_sets, latency, source=args.source)
     path = ds.save(args.out)
     info = dsmod.summary(ds)
     _say(f"dataset: {info['sets']} sets, {info['ticks']} ticks at 50 Hz; train {info['train']}"
-         f", test {info['test']}; mocap latency (ms) {info['latency_ms']}")
+         f", test {info['test']}")
+    _say(f"dataset: mocap latency removed (ms) {info['latency_ms']}; pressure->motion lag by "
+         f"cross-correlation (ms) {info['xcorr_lag_ms']}")
     _say(f"dataset: {path} ({info['fingerprint']})")
     return EXIT_OK
 
@@ -215,7 +223,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     build.add_argument("--out", required=True, help="data set file (.npz)")
     build.add_argument("--test-sets", type=int, default=3, help="last N sets are test sets")
     build.add_argument("--mocap-latency", default="auto",
-                       help="mocap latency in ms, or 'auto' (cross-correlation; default)")
+                       help="mocap latency to remove: ms, 'header' (declared by the mocap "
+                       "source), 'xcorr' (cross-correlation: camera latency + the tail's "
+                       "response lag), 'auto' (header if declared, else xcorr; default)")
     build.add_argument("--source", default="", help="free text stored in the data set")
     build.add_argument("--csv", action="store_true", help="sources are CSV files")
     build.add_argument("--time-col", help="CSV: time column")
@@ -236,8 +246,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     tr.add_argument("--max-seconds", type=float, default=150.0, help="time budget per net")
     tr.add_argument("--hidden", type=int, help="override Table I hidden units (all nets)")
     tr.add_argument("--fc1", type=int, help="override Table I FC1 size (all nets)")
-    tr.add_argument("--trajectories", type=int, default=300, help="P-comp trajectories")
-    tr.add_argument("--traj-ticks", type=int, default=640, help="P-comp trajectory length")
+    tr.add_argument("--trajectories", type=int, default=200, help="P-comp trajectories")
+    tr.add_argument("--traj-ticks", type=int, default=960, help="P-comp trajectory length")
     tr.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     tr.set_defaults(func=_train)
 

@@ -63,6 +63,8 @@ def record_set_sim(
         "set_index": schedule.set_index,
         "protocol_seed": schedule.seed,
         "twin_seed": seed,
+        # The twin's camera latency, declared as a mocap SDK reports it.
+        "mocap_latency_s": params.mocap_latency_s,
         "twin_params": dataclasses.asdict(params),
     }
     with SimRig(cfg, params=params, seed=seed) as rig:

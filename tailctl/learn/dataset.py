@@ -44,7 +44,8 @@ class SetData:
     kpa: np.ndarray  # [n, C] measured chamber pressure, kPa abs
     tip: np.ndarray  # [n, 2] end-point Y, Z, mm
     setpoint: np.ndarray  # [n, C] commanded kPa (NaN when the source has none)
-    latency_s: float = 0.0
+    latency_s: float = 0.0  # mocap latency removed
+    xcorr_lag_s: float = float("nan")  # pressure → motion lag by cross-correlation
 
     def __len__(self) -> int:
         return len(self.kpa)
@@ -80,8 +81,8 @@ class Dataset:
             arrays[f"setpoint_{i}"] = s.setpoint
         manifest = {
             "format": "tailctl-dataset/1",
-            "sets": [{"name": s.name, "latency_s": s.latency_s, "ticks": len(s)}
-                     for s in self.sets],
+            "sets": [{"name": s.name, "latency_s": s.latency_s, "xcorr_lag_s": s.xcorr_lag_s,
+                      "ticks": len(s)} for s in self.sets],
             "test": self.test,
             "pressure_names": self.pressure_names,
             "period_s": self.period_s,
@@ -103,7 +104,7 @@ class Dataset:
                 manifest = json.loads(str(z["manifest"]))
                 sets = [
                     SetData(m["name"], z[f"kpa_{i}"], z[f"tip_{i}"], z[f"setpoint_{i}"],
-                            m["latency_s"])
+                            m["latency_s"], m.get("xcorr_lag_s", float("nan")))
                     for i, m in enumerate(manifest["sets"])
                 ]
         except (OSError, KeyError, ValueError) as exc:
@@ -119,33 +120,53 @@ def choose_test_sets(n_sets: int, n_test: int) -> list[int]:
     return list(range(n_sets - n_test, n_sets))
 
 
+LATENCY_MODES = ("auto", "header", "xcorr")
+
+
 def set_from_recording(
-    path: str | Path, latency_s: float | None = None, max_lag_s: float = 0.3
+    path: str | Path, latency: str | float = "auto", max_lag_s: float = 0.3
 ) -> SetData:
-    """One recording directory → one set; ``latency_s=None`` estimates the mocap latency."""
+    """One recording directory → one set on the 50 Hz grid.
+
+    ``latency`` is the mocap latency to remove: seconds, or ``"header"`` (what the mocap
+    source declared in the recording header as ``mocap_latency_s``), ``"xcorr"`` (the
+    cross-correlation estimate, `sync.estimate_latency`: camera latency plus the tail's own
+    response lag, so an upper bound), or ``"auto"`` (header if declared, else xcorr). The
+    cross-correlation lag is computed and kept in every case, for the record.
+    """
     rec = read_recording(path)
     ticks, mocap = rec.ticks, rec.mocap
     if len(ticks["t"]) < 20 or len(mocap["t"]) < 20:
         raise DatasetError(f"{path}: recording has {len(ticks['t'])} ticks and "
                            f"{len(mocap['t'])} mocap samples; too short to use")
-    if latency_s is None:
-        latency_s, _ = sync.estimate_latency(ticks["t"], ticks["kpa"], mocap["t"],
-                                             mocap["yz"], max_lag_s)
+    xcorr, _ = sync.estimate_latency(ticks["t"], ticks["kpa"], mocap["t"], mocap["yz"],
+                                     max_lag_s)
+    declared = rec.header.get("mocap_latency_s")
+    if isinstance(latency, str):
+        if latency not in LATENCY_MODES:
+            raise DatasetError(f"latency mode {latency!r} not one of {LATENCY_MODES}")
+        if latency == "header" and declared is None:
+            raise DatasetError(f"{path}: header declares no mocap_latency_s")
+        use_header = latency == "header" or (latency == "auto" and declared is not None)
+        latency_s = float(declared) if use_header else xcorr
+    else:
+        latency_s = float(latency)
     try:
         grid = sync.resample(ticks["t"], ticks["kpa"], ticks["setpoint"], mocap["t"],
                              mocap["yz"], latency_s)
     except ValueError as exc:
         raise DatasetError(f"{path}: {exc}") from exc
-    return SetData(Path(path).name, grid["kpa"], grid["tip"], grid["setpoint"], latency_s)
+    return SetData(Path(path).name, grid["kpa"], grid["tip"], grid["setpoint"], latency_s,
+                   xcorr)
 
 
 def from_recordings(
     paths: Sequence[str | Path],
     n_test: int = 3,
-    latency_s: float | None = None,
+    latency: str | float = "auto",
     source: str = "",
 ) -> Dataset:
-    sets = [set_from_recording(p, latency_s) for p in paths]
+    sets = [set_from_recording(p, latency) for p in paths]
     return Dataset(sets, choose_test_sets(len(sets), n_test), source=source)
 
 
@@ -238,5 +259,6 @@ def summary(ds: Dataset) -> dict[str, Any]:
         "test": ds.test,
         "ticks": int(sum(len(s) for s in ds.sets)),
         "latency_ms": [round(1e3 * s.latency_s, 1) for s in ds.sets],
+        "xcorr_lag_ms": [round(1e3 * s.xcorr_lag_s, 1) for s in ds.sets],
         "fingerprint": ds.fingerprint(),
     }

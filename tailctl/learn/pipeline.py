@@ -32,11 +32,11 @@ VAL_FRACTION = 0.15
 
 @dataclasses.dataclass(frozen=True)
 class PcompConfig:
-    trajectories: int = 300
-    ticks: int = 640
-    dp_lr: float = 1.0
+    trajectories: int = 200
+    ticks: int = 960
+    dp_lr: float = 4.0
     dp_epochs: int = 100
-    batch: int = 60
+    batch: int = 100
     test_fraction: float = 0.1
     p_limits: tuple[float, float] = (40.0, 210.0)
 
