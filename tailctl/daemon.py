@@ -539,6 +539,7 @@ class DeadlineLoop:
             with contextlib.suppress(HardwareError):
                 daemon.hw.valves.all_off()
         finally:
+            gc.enable()
             self.done.set()
             if self.on_exit is not None:
                 self.on_exit()
@@ -759,6 +760,7 @@ class Runtime:
             self.loop_thread.join()
             self.server.close()
             self.publisher.close()
+            gc.unfreeze()
         error = self.loop_thread.error
         if error is not None:
             log.error("daemon.failed", error=f"{type(error).__name__}: {error}")

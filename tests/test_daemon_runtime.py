@@ -228,3 +228,21 @@ def test_port_in_use_is_a_config_error_naming_the_key():
             asyncio.run(runtime.run())
         hardware.close()
     assert runtime.daemon.ticks == 0 and all_shut(cfg, buses)
+
+
+def test_refused_realtime_scheduling_falls_back_to_normal(monkeypatch):
+    from tailctl.daemon import Daemon, DeadlineLoop
+
+    def refuse(*_args):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    cfg = local_cfg()
+    buses = mock_buses(cfg)
+    daemon = Daemon(cfg, open_hardware(cfg, buses))
+    loop = DeadlineLoop(daemon)
+    daemon.inputs.request_stop("one tick")
+    loop.start()
+    loop.join(5.0)
+    assert loop.error is None and loop.sched == "other"
+    assert daemon.ticks == 1 and daemon.supervisor.reason == "one tick"
