@@ -8,8 +8,11 @@ Three layers, on purpose:
   the twin as fast as the CPU allows (`LockStep`: data generation, closed-loop evaluation).
 * `DeadlineLoop` calls the tick on absolute ``time.monotonic()`` deadlines from a dedicated
   thread: sleep to just before the deadline, spin the rest, skip (and count) deadlines that an
-  overrun made impossible, never burst. (Measured on the development machine: asyncio's
-  timer wakes ≈1 ms late at p99, this thread ≈0.1 ms; see ``tests/bench/wakeup.py``.)
+  overrun made impossible, never burst. Chosen by measurement (``tests/bench/wakeup.py``,
+  50 Hz, the 2-core development machine): asyncio's timer woke 0.75 ms late at p50 and 3 ms
+  at p99; a thread sleeping to the deadline 0.15 / 0.2 ms; sleeping to 0.3 ms before it and
+  spinning 2 / 7 µs. SCHED_FIFO for this thread (``control.realtime_priority``) removes the
+  multi-millisecond outliers the normal scheduler gives on a busy machine.
 * `Runtime` is the asyncio side: the UDP server, telemetry, recorder, signals, sd_notify and
   lifecycle. It reaches the tick only through `Inputs`, whose slots hold the latest value,
   so the tick never waits for the network.
