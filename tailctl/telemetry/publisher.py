@@ -94,4 +94,4 @@ def age_ms(now: float, at: float | None) -> int:
     """Milliseconds since ``at``; 65535 when there was nothing."""
     if at is None or not math.isfinite(at):
         return 0xFFFF
-    return int(min(max((now - at) * 1000.0, 0.0), 0xFFFE))
+    return round(min(max((now - at) * 1000.0, 0.0), 0xFFFE))
