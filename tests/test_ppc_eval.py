@@ -117,8 +117,9 @@ def test_window_method_equals_streaming_from_zero_state(models_dir: Path) -> Non
 
 
 def test_bench_reports_the_documented_keys(models_dir: Path) -> None:
-    figures = bench(models_dir, ticks=30, warmup=5)
-    for key in ("stream_median_us", "stream_p99_us", "window_median_us", "window_p99_us"):
+    figures = bench(models_dir, ticks=60, cold=10)
+    for key in ("stream_median_us", "stream_p99_us", "window_median_us", "window_p99_us",
+                "stream_cold_median_us"):
         assert figures[key] > 0
     assert figures["ratio"] == pytest.approx(
         figures["window_median_us"] / figures["stream_median_us"], rel=0.02)

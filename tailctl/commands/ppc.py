@@ -104,6 +104,8 @@ def _bench(args: argparse.Namespace) -> int:
               f"p99 {figures['stream_p99_us']:8.1f} µs   (one fused run() per tick)")
         print(f"  separate     median {figures['separate_median_us']:8.1f} µs   "
               f"p99 {figures['separate_p99_us']:8.1f} µs   (three sessions)")
+        print(f"  cold cache   median {figures['stream_cold_median_us']:8.1f} µs   "
+              f"p99 {figures['stream_cold_p99_us']:8.1f} µs   (right after a window tick)")
         print(f"window method  median {figures['window_median_us']:8.1f} µs   "
               f"p99 {figures['window_p99_us']:8.1f} µs   ({figures['window']} samples)")
         print(f"ratio {figures['ratio']:.1f}×   models {figures['models']} ({figures['sizes']})")

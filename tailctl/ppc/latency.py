@@ -1,11 +1,11 @@
 """Per-tick latency of the full PPC: streaming (this runtime) against the paper's window method.
 
 Streaming: one step of each net per tick with the recurrent state carried (`FusedChain`, one
-``run()``; the separate-session chain is timed too, to show what fusion buys). Window: what
-the paper's Raspberry Pi did (§V.B) — every tick the last 100 targets go through IK, FK and
-P-comp from a zero state (the full-sequence graphs ``<name>.seq.onnx``) and the last sample
-is the set-point. Both run interleaved tick by tick in the same process, so machine load
-hits them alike; the garbage collector is off while timing, as on the daemon's tick path.
+``run()`` of the folded graph; the separate-session chain is timed too, to show what fusion
+buys). Window: what the paper's Raspberry Pi did (§V.B) — every tick the last 100 targets go
+through IK, FK and P-comp from a zero state (the full-sequence graphs ``<name>.seq.onnx``)
+and the last sample is the set-point. All run in the same process, taking turns; the garbage
+collector is off while timing, as on the daemon's tick path.
 """
 
 from __future__ import annotations
@@ -49,51 +49,68 @@ def _summary(ns: list[int]) -> tuple[float, float]:
     return float(np.median(us)), float(np.percentile(us, 99))
 
 
-def bench(directory: str | Path, ticks: int = 2000, warmup: int = 100,
+BLOCK = 50
+
+
+def bench(directory: str | Path, ticks: int = 2000, cold: int = 300,
           min_kpa: float = 40.0, max_kpa: float = 210.0) -> dict[str, float | int | str]:
-    """Time ``ticks`` ticks of each method on a circle at 75 mm/s; figures in µs."""
+    """Time ``ticks`` ticks of each method on a circle at 75 mm/s; figures in µs.
+
+    The methods take turns in blocks of `BLOCK` ticks (the first two of a block untimed), so
+    machine load hits them alike and each runs with its weights in cache, as a tick loop
+    that runs nothing else would. ``cold`` more streaming ticks are timed each right after a
+    window tick has flushed the caches — closer to a daemon whose tick shares the core.
+    """
     d = Path(directory)
     stream = {n: load_net(d, n) for n in ("ik", "fk", "pcomp")}
     seq = {n: load_net(d, n, "sequence") for n in ("ik", "fk", "pcomp")}
     fused = FusedChain(stream["ik"], stream["fk"], stream["pcomp"], min_kpa, max_kpa)
     separate = SeparateChain(stream["ik"], stream["fk"], stream["pcomp"], min_kpa, max_kpa)
     window = WindowPPC(seq["ik"], seq["fk"], seq["pcomp"], min_kpa, max_kpa)
-    loop = trajectories.circle(repeat=1 + (ticks + warmup + WINDOW) // 250)
+    n_blocks = max(1, ticks // (BLOCK - 2))
+    loop = trajectories.circle(repeat=2 + (n_blocks * BLOCK + cold + WINDOW) // 250)
     clock = time.perf_counter_ns
-    times: dict[str, list[int]] = {"stream": [], "separate": [], "window": []}
+    methods = {
+        "stream": lambda i: fused.step(loop[i + WINDOW], loop[i + WINDOW]),
+        "separate": lambda i: separate.step(loop[i + WINDOW], loop[i + WINDOW]),
+        "window": lambda i: window.step(loop[i + 1 : i + 1 + WINDOW]),
+    }
+    times: dict[str, list[int]] = {name: [] for name in (*methods, "cold")}
     was_enabled = gc.isenabled()
     gc.disable()
     try:
-        for i in range(warmup + ticks):
-            t = loop[i + WINDOW]
+        for b in range(n_blocks):
+            for name, step in methods.items():
+                for k in range(BLOCK):
+                    i = b * BLOCK + k
+                    t0 = clock()
+                    step(i)
+                    t1 = clock()
+                    if k >= 2:
+                        times[name].append(t1 - t0)
+        for i in range(cold):
+            methods["window"](i)
             t0 = clock()
-            fused.step(t, t)
-            t1 = clock()
-            separate.step(t, t)
-            t2 = clock()
-            window.step(loop[i + 1 : i + 1 + WINDOW])
-            t3 = clock()
-            if i >= warmup:
-                times["stream"].append(t1 - t0)
-                times["separate"].append(t2 - t1)
-                times["window"].append(t3 - t2)
+            methods["stream"](i)
+            times["cold"].append(clock() - t0)
     finally:
         if was_enabled:
             gc.enable()
-    s_med, s_p99 = _summary(times["stream"])
-    sep_med, sep_p99 = _summary(times["separate"])
-    w_med, w_p99 = _summary(times["window"])
+    figures = {name: _summary(ns) for name, ns in times.items()}
     sizes = {n: f"{net.meta.hidden}/{net.meta.architecture['fc1']}" for n, net in stream.items()}
     return {
-        "stream_median_us": round(s_med, 1),
-        "stream_p99_us": round(s_p99, 1),
-        "window_median_us": round(w_med, 1),
-        "window_p99_us": round(w_p99, 1),
-        "ratio": round(w_med / s_med, 1),
-        "separate_median_us": round(sep_med, 1),
-        "separate_p99_us": round(sep_p99, 1),
+        "stream_median_us": round(figures["stream"][0], 1),
+        "stream_p99_us": round(figures["stream"][1], 1),
+        "window_median_us": round(figures["window"][0], 1),
+        "window_p99_us": round(figures["window"][1], 1),
+        "ratio": round(figures["window"][0] / figures["stream"][0], 1),
+        "separate_median_us": round(figures["separate"][0], 1),
+        "separate_p99_us": round(figures["separate"][1], 1),
+        "stream_cold_median_us": round(figures["cold"][0], 1),
+        "stream_cold_p99_us": round(figures["cold"][1], 1),
+        "folded": ",".join(fused.folded) or "none",
         "window": WINDOW,
-        "ticks": ticks,
+        "ticks": len(times["stream"]),
         "models": str(d),
         "sizes": ", ".join(f"{k} {v}" for k, v in sizes.items()),
     }
