@@ -105,7 +105,7 @@ def _bench(args: argparse.Namespace) -> int:
         print(f"  separate     median {figures['separate_median_us']:8.1f} µs   "
               f"p99 {figures['separate_p99_us']:8.1f} µs   (three sessions)")
         print(f"  cold cache   median {figures['stream_cold_median_us']:8.1f} µs   "
-              f"p99 {figures['stream_cold_p99_us']:8.1f} µs   (right after a window tick)")
+              f"p99 {figures['stream_cold_p99_us']:8.1f} µs   (after sleeping a tick period)")
         print(f"window method  median {figures['window_median_us']:8.1f} µs   "
               f"p99 {figures['window_p99_us']:8.1f} µs   ({figures['window']} samples)")
         print(f"ratio {figures['ratio']:.1f}×   models {figures['models']} ({figures['sizes']})")

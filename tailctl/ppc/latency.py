@@ -50,16 +50,18 @@ def _summary(ns: list[int]) -> tuple[float, float]:
 
 
 BLOCK = 50
+TICK_S = trajectories.TICK_S
 
 
-def bench(directory: str | Path, ticks: int = 2000, cold: int = 300,
+def bench(directory: str | Path, ticks: int = 2000, cold: int = 150,
           min_kpa: float = 40.0, max_kpa: float = 210.0) -> dict[str, float | int | str]:
     """Time ``ticks`` ticks of each method on a circle at 75 mm/s; figures in µs.
 
     The methods take turns in blocks of `BLOCK` ticks (the first two of a block untimed), so
     machine load hits them alike and each runs with its weights in cache, as a tick loop
-    that runs nothing else would. ``cold`` more streaming ticks are timed each right after a
-    window tick has flushed the caches — closer to a daemon whose tick shares the core.
+    that runs nothing else would. ``cold`` more streaming ticks are timed each after a tick
+    period of sleep, as in the daemon, where whatever else runs meanwhile evicts the weights
+    from the caches.
     """
     d = Path(directory)
     stream = {n: load_net(d, n) for n in ("ik", "fk", "pcomp")}
@@ -89,7 +91,7 @@ def bench(directory: str | Path, ticks: int = 2000, cold: int = 300,
                     if k >= 2:
                         times[name].append(t1 - t0)
         for i in range(cold):
-            methods["window"](i)
+            time.sleep(TICK_S)
             t0 = clock()
             methods["stream"](i)
             times["cold"].append(clock() - t0)
