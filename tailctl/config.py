@@ -216,7 +216,12 @@ class MountConfig:
 @dataclass(frozen=True)
 class PPCConfig:
     models_dir: str | None = None
-    mode: str = choice("ik-only", "ppc", "ppc-ikp", "linear", "linear-ahead", default="ppc")
+    mode: str = choice(
+        "ik-only", "ppc", "ppc-ahead", "ppc-ikp", "linear", "linear-ahead", default="ppc"
+    )
+    # ppc-ahead: the whole PPC aims at the target this many ticks on, to make up for the lag
+    # from set-point to chamber pressure that the nets (trained on measured pressure) omit.
+    ahead_ticks: int = span(1, 100, "ticks", default=8)
 
 
 @dataclass(frozen=True)

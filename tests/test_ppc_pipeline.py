@@ -241,3 +241,16 @@ def test_an_unknown_graph_shape_is_spliced_unchanged(models_dir: Path) -> None:
         np.testing.assert_allclose(fused.step(t, t).p_cp, want, atol=1e-4)
         differs |= not np.allclose(plain.step(t, t).p_cp, want, atol=1e-3)
     assert differs  # the ReLU changed the function, and the fused graph kept it
+
+
+def test_ppc_ahead_aims_the_whole_ppc_at_the_target_k_ticks_on(models_dir: Path) -> None:
+    models = load_models(models_dir)
+    ahead = Pipeline(models, "ppc-ahead", LO, HI, ahead_ticks=6)
+    assert ahead.lookahead == 6
+    plain = Pipeline(models, "ppc", LO, HI)
+    traj = _circle(50)
+    for i in range(44):
+        got = ahead.step(i, traj[i], traj[i + 6])
+        want = plain.step(i, traj[i + 6], traj[i + 6])
+        np.testing.assert_allclose(got.p_cp, want.p_cp, atol=1e-5)
+        np.testing.assert_allclose(got.t_md, want.t_md, atol=1e-5)

@@ -13,7 +13,7 @@ from tailctl.commands.daemon import bench_group
 from tailctl.config import with_backend
 from tailctl.ppc import evaluate, report
 from tailctl.ppc.models import ModelError, models_dir
-from tailctl.ppc.pipeline import PipelineError, load_models
+from tailctl.ppc.pipeline import MODES, PipelineError, load_models
 
 
 def _models_path(args: argparse.Namespace) -> Path:
@@ -70,10 +70,11 @@ def _demo(args: argparse.Namespace) -> int:
 
     directory = _models_path(args)
     cfg = config_from_args(args)
-    print(f"tailctl demo: daemon on the twin, PPC mode {args.mode}, models {directory}; "
+    mode = args.mode or cfg.ppc.mode
+    print(f"tailctl demo: daemon on the twin, PPC mode {mode}, models {directory}; "
           f"streaming {', '.join(demo.SHAPES)} at {args.speed:g} mm/s over UDP…", flush=True)
     try:
-        results = demo.run(cfg, directory, args.mode, args.speed, args.loops, args.port)
+        results = demo.run(cfg, directory, mode, args.speed, args.loops, args.port)
     except (ModelError, PipelineError) as exc:
         print(f"tailctl: demo: {exc}", file=sys.stderr)
         return EXIT_FAULT
@@ -156,8 +157,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         "the shipped models, streams a circle, a hexagon and a square (radius 60 mm) over UDP "
         "from the client, prints the tracking table and writes target-vs-achieved plots.",
     )
-    dm.add_argument("--mode", default="ppc", choices=("ik-only", "ppc", "ppc-ikp", "linear",
-                                                       "linear-ahead"))
+    dm.add_argument("--mode", choices=MODES, help="PPC mode (default: ppc.mode of the config)")
     dm.add_argument("--speed", type=float, default=75.0, help="end-point speed, mm/s")
     dm.add_argument("--loops", type=int, default=2, help="loops per shape (first: warm-up)")
     dm.add_argument("--models", metavar="DIR", help="models folder (default: config, shipped)")

@@ -101,7 +101,8 @@ def run(cfg: Config, models_dir: Path, mode: str = "ppc", speed_mm_s: float = 75
 
     cfg = demo_config(cfg, port)
     logs.configure(cfg.logging.level, "console")
-    pipeline = open_pipeline(models_dir, mode, cfg.limits.min_kpa, cfg.limits.max_kpa)
+    pipeline = open_pipeline(models_dir, mode, cfg.limits.min_kpa, cfg.limits.max_kpa,
+                             ahead_ticks=cfg.ppc.ahead_ticks)
     cases = [evaluate.Case(shape, speed_mm_s, loops) for shape in SHAPES]
     plans = [evaluate.plan(c) for c in cases]
     samples: list[Sample] = []

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tailctl.config import Config, LimitsConfig
+from tailctl.config import Config
 from tailctl.ppc import scoring, trajectories
 from tailctl.ppc.pipeline import Models, Pipeline
 from tailctl.ppc.stream import StreamingSession
@@ -100,6 +100,11 @@ def plan(case: Case) -> Plan:
     return Plan(np.concatenate((settle, loops)), slice(start, len(settle) + len(loops)))
 
 
+def _pipeline(models: Models, mode: str, ik: str, cfg: Config) -> Pipeline:
+    return Pipeline(models, mode, cfg.limits.min_kpa, cfg.limits.max_kpa, ik=ik,
+                    ahead_ticks=cfg.ppc.ahead_ticks)
+
+
 def _ahead(targets: np.ndarray, i: int, k: int) -> np.ndarray:
     return targets[min(i + k, len(targets) - 1)]
 
@@ -108,15 +113,14 @@ def _ahead(targets: np.ndarray, i: int, k: int) -> np.ndarray:
 
 
 def fk_sim(models: Models, case: Case, mode: str, ik: str = "ik",
-           limits: LimitsConfig | None = None) -> Run:
+           ppc: Config | None = None) -> Run:
     """The mode's set-points, tick by tick, through a fresh FK stream as the simulator."""
     fk = models.nets["fk"]
     simulator = StreamingSession(
         fk.session, dict(zip(fk.state_inputs, fk.state_outputs, strict=True)),
         dict.fromkeys(fk.state_inputs, fk.state_shape), ["y"],
     )
-    limits = limits or LimitsConfig()
-    pipeline = Pipeline(models, mode, limits.min_kpa, limits.max_kpa, ik=ik)
+    pipeline = _pipeline(models, mode, ik, ppc or Config())
     p = plan(case)
     la = pipeline.lookahead
     achieved = np.empty_like(p.targets)
@@ -142,9 +146,11 @@ def closed_loop(cfg: Config, models: Models, case: Case, mode: str, ik: str = "i
     from tailctl.daemon import Daemon, LockStep
     from tailctl.sim import SimRig
 
-    pipeline = Pipeline(models, mode, cfg.limits.min_kpa, cfg.limits.max_kpa, ik=ik)
+    pipeline = _pipeline(models, mode, ik, cfg)
     p = plan(case)
     padded = np.concatenate((p.targets, np.repeat(p.targets[-1:], CHUNK, axis=0)))
+    if pipeline.lookahead >= CHUNK:
+        raise ValueError(f"look-ahead {pipeline.lookahead} needs chunks longer than {CHUNK}")
     achieved = np.empty_like(p.targets)
     with SimRig(cfg, seed=seed) as rig:
         daemon = Daemon(rig.cfg, rig.hardware, pipeline=pipeline)
@@ -166,7 +172,7 @@ def closed_loop(cfg: Config, models: Models, case: Case, mode: str, ik: str = "i
 NON_STATIC = ("circle", "hexagon", "square")
 SPEEDS = (60.0, 75.0, 85.0)
 QUASI_STATIC = ("hexagon-qs", "square-qs")
-MODES = ("ik-only", "ppc", "ppc-ikp", "linear", "linear-ahead")
+MODES = ("ik-only", "ppc", "ppc-ahead", "ppc-ikp", "linear", "linear-ahead")
 
 
 def suite(speeds: tuple[float, ...] = SPEEDS, loops: int = 3) -> Iterator[tuple[Case, str, str]]:
@@ -178,10 +184,10 @@ def suite(speeds: tuple[float, ...] = SPEEDS, loops: int = 3) -> Iterator[tuple[
                 yield case, mode, "ik"
             yield case, "ik-only", "ik_gru"
     for shape in QUASI_STATIC:
-        for mode in ("ik-only", "ppc"):
+        for mode in ("ik-only", "ppc", "ppc-ahead"):
             yield Case(shape, trajectories.QUASI_STATIC_SPEED_MM_S, 1), mode, "ik"
     for shape in SWEEPS:
-        for mode in ("ik-only", "ppc"):
+        for mode in ("ik-only", "ppc", "ppc-ahead"):
             yield Case(shape, 2 * (SWEEPS[shape][2] - SWEEPS[shape][1]) / SWEEP_PERIOD_S,
                        loops), mode, "ik"
 
@@ -201,7 +207,7 @@ def run_suite(
     for case, mode, ik in suite(speeds, loops):
         if models.why_not(mode, ik) is not None:
             continue
-        here = [fk_sim(models, case, mode, ik, None if cfg is None else cfg.limits)]
+        here = [fk_sim(models, case, mode, ik, cfg)]
         if cfg is not None:
             here.append(closed_loop(cfg, models, case, mode, ik))
         for run in here:

@@ -4,7 +4,10 @@ Modes (paper §II.A, §V.B and two baselines):
 
 - ``ik-only``       P = IK(T)
 - ``ppc``           P = IK(T) + Pcomp(T − FK(IK(T)))
-- ``ppc-ikp``       the same with IKP, whose input is the target 10 ticks ahead
+- ``ppc-ahead``     the same for the target ``ahead_ticks`` on (T ← T_{i+k}): the nets map
+                    *measured* pressure to the tip, so the lag from set-point to chamber
+                    pressure (≈ 8 ticks on the twin at 75 mm/s) is otherwise not made up
+- ``ppc-ikp``       PPC with IKP, whose input is the target 10 ticks ahead
 - ``linear``        P = ridge map(T)
 - ``linear-ahead``  P = ridge map(T 10 ticks ahead)
 
@@ -29,11 +32,12 @@ from tailctl.ppc.linear import LinearMap, LinearMapError
 from tailctl.ppc.models import LoadedNet, ModelError, load_net
 from tailctl.ppc.stream import StreamingSession
 
-MODES = ("ik-only", "ppc", "ppc-ikp", "linear", "linear-ahead")
+MODES = ("ik-only", "ppc", "ppc-ahead", "ppc-ikp", "linear", "linear-ahead")
 #: Networks each mode needs (``ik`` may be swapped for ``ik_gru`` by the evaluation).
 NEEDS: dict[str, tuple[str, ...]] = {
     "ik-only": ("ik",),
     "ppc": ("ik", "fk", "pcomp"),
+    "ppc-ahead": ("ik", "fk", "pcomp"),
     "ppc-ikp": ("ikp", "fk", "pcomp"),
     "linear": (),
     "linear-ahead": (),
@@ -66,6 +70,11 @@ class Models:
         return None
 
 
+def _chain_of(mode: str) -> str:
+    """ppc-ahead runs the ppc chain on shifted targets."""
+    return "ppc" if mode == "ppc-ahead" else mode
+
+
 def _needs(mode: str, ik: str) -> tuple[str, ...]:
     return tuple(ik if n == "ik" else n for n in NEEDS[mode])
 
@@ -96,8 +105,10 @@ class Pipeline:
         max_kpa: float,
         fused: bool = True,
         ik: str = "ik",
+        ahead_ticks: int = 8,
     ) -> None:
         self.models = models
+        self.ahead_ticks = ahead_ticks
         self.min_kpa, self.max_kpa = float(min_kpa), float(max_kpa)
         self.fused = fused
         self.ik = ik
@@ -124,6 +135,8 @@ class Pipeline:
         """Ticks ahead of now the ``ahead`` target of `step` must be."""
         if self._mode == "ppc-ikp":
             return int(self.models.nets["ikp"].meta.lookahead)
+        if self._mode == "ppc-ahead":
+            return self.ahead_ticks
         if self._mode == "linear-ahead":
             assert self.models.linear is not None
             return int(self.models.linear.lookahead)
@@ -134,8 +147,9 @@ class Pipeline:
         reason = self.models.why_not(mode, self.ik)
         if reason is not None:
             raise PipelineError(f"mode {mode} unavailable: {reason}")
-        if not mode.startswith("linear") and mode not in self._chains:
-            self._chains[mode] = self._build(mode)
+        chain = _chain_of(mode)
+        if not mode.startswith("linear") and chain not in self._chains:
+            self._chains[chain] = self._build(mode)
         self._mode = mode
         self.reset()
 
@@ -146,7 +160,7 @@ class Pipeline:
         return kind(ik, fk, pcomp, self.min_kpa, self.max_kpa)
 
     def reset(self) -> None:
-        chain = self._chains.get(self._mode)
+        chain = self._chains.get(_chain_of(self._mode))
         if chain is not None:
             chain.reset()
         if self._estimator is not None:
@@ -168,6 +182,8 @@ class Pipeline:
             src = ahead if self._mode == "linear-ahead" else target
             p = self.models.linear.predict(src)
             out = TickOutput(np.clip(p, self.min_kpa, self.max_kpa), p, np.full(2, np.nan))
+        elif self._mode == "ppc-ahead":
+            out = self._chains["ppc"].step(ahead, ahead)
         else:
             ik_in = ahead if self._mode == "ppc-ikp" else target
             out = self._chains[self._mode].step(target, ik_in)
@@ -184,8 +200,10 @@ class Pipeline:
 
 
 def open_pipeline(
-    directory: str | Path, mode: str, min_kpa: float, max_kpa: float, fused: bool = True
+    directory: str | Path, mode: str, min_kpa: float, max_kpa: float, fused: bool = True,
+    ahead_ticks: int = 8,
 ) -> Pipeline:
     """Load a models folder and start in ``mode``: `PipelineError` naming what is wrong."""
-    return Pipeline(load_models(directory), mode, min_kpa, max_kpa, fused=fused)
+    return Pipeline(load_models(directory), mode, min_kpa, max_kpa, fused=fused,
+                    ahead_ticks=ahead_ticks)
 

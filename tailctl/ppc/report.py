@@ -18,6 +18,8 @@ import numpy as np
 from tailctl.ppc import scoring
 from tailctl.ppc.evaluate import NON_STATIC, QUASI_STATIC, SWEEPS, Run, hysteresis_pct
 
+#: The compensated modes whose gain over IK-only the report states.
+AIMED = ("ppc", "ppc-ahead", "ppc-ikp")
 WHERE_TITLE = {"fk_sim": "FK-simulation (FK net as simulator)",
                "closed_loop": "Closed loop on the twin (daemon, real drivers, mock buses)"}
 
@@ -51,14 +53,13 @@ def summary(runs: Sequence[Run]) -> dict[str, Any]:
             continue
         ppc = [r.row()["nrmse_pct"] for r in mine if r.mode == "ppc" and r.case.shape in
                NON_STATIC]
-        red = {m: [x["reduction_pct"] for x in reductions(mine, m)] for m in ("ppc", "ppc-ikp")}
+        red = {m: [x["reduction_pct"] for x in reductions(mine, m)] for m in AIMED}
         hyst = {f"{r.case.shape} {r.mode}": round(hysteresis_pct(r), 1)
                 for r in mine if r.case.shape in SWEEPS}
         result[where] = {
             "ppc_nrmse_max_pct": round(max(ppc), 2) if ppc else None,
-            "ppc_reduction_mean_pct": round(float(np.mean(red["ppc"])), 1) if red["ppc"] else None,
-            "ppc_ikp_reduction_mean_pct": (round(float(np.mean(red["ppc-ikp"])), 1)
-                                           if red["ppc-ikp"] else None),
+            **{f"{m.replace('-', '_')}_reduction_mean_pct":
+               round(float(np.mean(red[m])), 1) if red[m] else None for m in AIMED},
             "hysteresis_pct": hyst,
         }
     return result
@@ -68,10 +69,11 @@ def markdown(runs: Sequence[Run], bench: dict[str, Any] | None = None) -> str:
     lines = ["# PPC evaluation", ""]
     s = summary(runs)
     for where, figures in s.items():
+        cuts = ", ".join(f"{m} {figures[m.replace('-', '_') + '_reduction_mean_pct']} %"
+                         for m in AIMED)
         lines.append(f"- **{WHERE_TITLE[where]}**: worst PPC nRMSE "
                      f"{figures['ppc_nrmse_max_pct']} % of 200 mm; mean RMSE reduction vs "
-                     f"IK-only: PPC {figures['ppc_reduction_mean_pct']} %, PPC-IKP "
-                     f"{figures['ppc_ikp_reduction_mean_pct']} %")
+                     f"IK-only: {cuts}")
     lines.append("")
     for where in ("fk_sim", "closed_loop"):
         rows = [r.row() for r in runs if r.where == where]
@@ -83,14 +85,15 @@ def markdown(runs: Sequence[Run], bench: dict[str, Any] | None = None) -> str:
         lines += [f"| {r['shape']} | {r['speed_mm_s']:g} | {_label(r)} | {r['rmse_y_mm']:.2f} | "
                   f"{r['rmse_z_mm']:.2f} | {r['nrmse_pct']:.2f} |" for r in rows
                   if r["shape"] not in SWEEPS]
-        lines += ["", "Reduction of the mean (Y, Z) RMSE vs IK-only:", "",
-                  "| shape | mm/s | PPC % | PPC-IKP % |", "|---|---:|---:|---:|"]
+        lines += ["", "Reduction of the mean (Y, Z) RMSE vs IK-only (%):", "",
+                  "| shape | mm/s | " + " | ".join(AIMED) + " |",
+                  "|---|---:|" + "---:|" * len(AIMED)]
         mine = [r for r in runs if r.where == where]
         red = {(x["shape"], x["speed_mm_s"], x["mode"]): x["reduction_pct"]
-               for m in ("ppc", "ppc-ikp") for x in reductions(mine, m)}
+               for m in AIMED for x in reductions(mine, m)}
         for shape, speed in sorted({(k[0], k[1]) for k in red}):
-            lines.append(f"| {shape} | {speed:g} | {red.get((shape, speed, 'ppc'), '–')} | "
-                         f"{red.get((shape, speed, 'ppc-ikp'), '–')} |")
+            cells = " | ".join(str(red.get((shape, speed, m), "–")) for m in AIMED)
+            lines.append(f"| {shape} | {speed:g} | {cells} |")
         hyst = s[where]["hysteresis_pct"]
         if hyst:
             lines += ["", "Hysteresis rate of the reciprocating sweeps (paper §IV.E):", ""]
@@ -130,7 +133,7 @@ def write(runs: Sequence[Run], out: Path, bench: dict[str, Any] | None = None) -
     """eval.md, eval.json and one PNG per place and non-static shape at its middle speed."""
     out.mkdir(parents=True, exist_ok=True)
     rows = [r.row() for r in runs]
-    data = {"rows": rows, "reductions": reductions(runs) + reductions(runs, "ppc-ikp"),
+    data = {"rows": rows, "reductions": [x for m in AIMED for x in reductions(runs, m)],
             "summary": summary(runs), "bench": bench}
     written = [out / "eval.md", out / "eval.json"]
     written[0].write_text(markdown(runs, bench))
@@ -138,7 +141,7 @@ def write(runs: Sequence[Run], out: Path, bench: dict[str, Any] | None = None) -
     for where in ("fk_sim", "closed_loop"):
         for shape in NON_STATIC + tuple(SWEEPS):
             mine = [r for r in runs if r.where == where and r.case.shape == shape
-                    and r.mode in ("ik-only", "ppc", "ppc-ikp") and r.ik != "ik_gru"]
+                    and r.mode in ("ik-only", *AIMED) and r.ik != "ik_gru"]
             if not mine:
                 continue
             speeds = sorted({r.case.speed_mm_s for r in mine})
