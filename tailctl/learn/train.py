@@ -27,11 +27,12 @@ Log = Callable[[str], None]
 
 @dataclass(frozen=True)
 class TrainConfig:
-    max_epochs: int = 80
-    patience: int = 10
+    max_epochs: int = 200
+    patience: int = 15
+    lr_patience: int = 5
     stream_ticks: int = 400
     window_ticks: int = 50
-    batch: int = 32
+    batch: int = 16
     clip: float = 1.0
     max_seconds: float = 240.0
     seed: int = 0
@@ -103,7 +104,7 @@ def fit(
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr or net.spec.lr)
-    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=3)
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=cfg.lr_patience)
     hist = History()
     best_state = {k: v.clone() for k, v in net.state_dict().items()}
     t_start = time.monotonic()
