@@ -92,8 +92,9 @@ def _stream_shapes(cfg: Config, plans: list[evaluate.Plan], marks: list[tuple[in
 
 
 def run(cfg: Config, models_dir: Path, mode: str = "ppc", speed_mm_s: float = 75.0,
-        loops: int = 2, port: int | None = None) -> list[ShapeResult]:
-    """Run the daemon on the twin, stream the three shapes over UDP, score each one."""
+        loops: int = 2, port: int | None = None,
+        shapes: tuple[str, ...] = SHAPES) -> list[ShapeResult]:
+    """Run the daemon on the twin, stream the shapes over UDP, score each one."""
     from tailctl.control.safety import State
     from tailctl.daemon import Runtime, TickRecord
     from tailctl.sim import SimRig, WallClockRunner
@@ -103,7 +104,7 @@ def run(cfg: Config, models_dir: Path, mode: str = "ppc", speed_mm_s: float = 75
     logs.configure(cfg.logging.level, "console")
     pipeline = open_pipeline(models_dir, mode, cfg.limits.min_kpa, cfg.limits.max_kpa,
                              ahead_ticks=cfg.ppc.ahead_ticks)
-    cases = [evaluate.Case(shape, speed_mm_s, loops) for shape in SHAPES]
+    cases = [evaluate.Case(shape, speed_mm_s, loops) for shape in shapes]
     plans = [evaluate.plan(c) for c in cases]
     samples: list[Sample] = []
     marks: list[tuple[int, int]] = []
