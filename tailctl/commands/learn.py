@@ -45,8 +45,9 @@ def _record(args: argparse.Namespace) -> int:
     from tailctl.learn import acquire, protocol
 
     if not args.sim:
-        raise UsageError("record: only --sim (the twin in lock-step) is available; recording "
-                         "a real tail needs the daemon's network client, not in this build")
+        raise UsageError("record: only --sim (the twin in lock-step) is available in this "
+                         "build; on a real tail record with `tailctl run --record DIR` and "
+                         "build the data set from that recording or from CSV")
     cfg = config_from_args(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
