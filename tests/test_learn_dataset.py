@@ -52,6 +52,21 @@ def test_resample_puts_mocap_on_the_pressure_time_base():
     assert np.max(np.abs(late["tip"] - tip_at(late["t"]))) > 2.0
 
 
+def test_failed_reads_and_lost_markers_are_bridged():
+    rng = np.random.default_rng(4)
+    t, kpa, tip_at = _static_tail(12.0, rng)
+    t_capture = np.arange(0.0, 12.0, 1 / 120)
+    yz = tip_at(t_capture)
+    kpa, yz = kpa.copy(), yz.copy()
+    kpa[100:103] = np.nan  # three ticks without a sensor reading
+    yz[500:510] = np.nan  # the marker lost for 80 ms
+    est, _ = sync.estimate_latency(t, kpa, t_capture + 0.02, yz)
+    assert est == pytest.approx(0.02, abs=0.004)
+    out = sync.resample(t, kpa, kpa, t_capture + 0.02, yz, 0.02)
+    assert np.all(np.isfinite(out["kpa"])) and np.all(np.isfinite(out["tip"]))
+    assert np.max(np.abs(out["tip"] - tip_at(out["t"]))) < 1.0
+
+
 def _write_csv(path, rate_hz: float, channels: int, seconds: float = 3.0) -> None:
     t = np.arange(0, seconds, 1 / rate_hz)
     rows = ["ms," + ",".join(f"p{k}" for k in range(channels)) + ",y,z"]

@@ -60,6 +60,10 @@ def estimate_latency(
     step_s: float = 0.002,
 ) -> tuple[float, float]:
     """(latency s, peak correlation): mocap arrival time minus the moment of the pose."""
+    read = np.all(np.isfinite(kpa), axis=1)
+    t, kpa = t[read], kpa[read]
+    seen = np.all(np.isfinite(yz), axis=1)
+    t_mocap, yz = t_mocap[seen], yz[seen]
     lags = np.arange(0.0, max_lag_s + step_s / 2, step_s)
     corr = np.array([_correlation_at(lag, t, kpa, t_mocap, yz) for lag in lags])
     k = int(np.argmax(corr))
@@ -84,24 +88,26 @@ def resample(
 ) -> dict[str, np.ndarray]:
     """Pressures, set-points and tip on a uniform grid covering both streams.
 
-    Set-points are held (zero-order), measured values interpolated. Rows without mocap on
-    both sides (start, end, dropouts longer than the grid) are cut at the ends and, inside,
-    filled by interpolation across the gap.
+    Set-points are held (zero-order), measured values interpolated. Samples that are not
+    finite (a failed sensor read, a lost marker) are skipped and the gap interpolated across;
+    the grid covers only the time both streams have.
     """
     t_pose = t_mocap - latency_s
     good = np.all(np.isfinite(yz), axis=1)
     t_pose, yz = t_pose[good], yz[good]
-    if len(t_pose) < 2 or len(t) < 2:
+    read = np.all(np.isfinite(kpa), axis=1)
+    t_kpa, kpa = t[read], kpa[read]
+    if len(t_pose) < 2 or len(t_kpa) < 2:
         raise ValueError("recording too short: need pressure ticks and mocap samples")
-    t0 = max(t[0], t_pose[0])
-    t1 = min(t[-1], t_pose[-1])
+    t0 = max(t_kpa[0], t_pose[0])
+    t1 = min(t_kpa[-1], t_pose[-1])
     if t1 - t0 < 10 * period_s:
         raise ValueError("pressure and mocap streams hardly overlap in time")
     grid = uniform_grid(t0, t1, period_s)
     held = np.clip(np.searchsorted(t, grid, side="right") - 1, 0, len(t) - 1)
     return {
         "t": grid,
-        "kpa": interp_columns(grid, t, kpa),
+        "kpa": interp_columns(grid, t_kpa, kpa),
         "setpoint": setpoint[held],
         "tip": interp_columns(grid, t_pose, yz),
     }
