@@ -254,3 +254,26 @@ def test_ppc_ahead_aims_the_whole_ppc_at_the_target_k_ticks_on(models_dir: Path)
         want = plain.step(i, traj[i + 6], traj[i + 6])
         np.testing.assert_allclose(got.p_cp, want.p_cp, atol=1e-5)
         np.testing.assert_allclose(got.t_md, want.t_md, atol=1e-5)
+
+
+def test_pipeline_from_config_uses_the_configured_folder_mode_and_limits(
+    models_dir: Path,
+) -> None:
+    import dataclasses
+
+    from tailctl.config import load
+    from tailctl.ppc.models import SHIPPED_MODELS
+    from tailctl.ppc.models import models_dir as resolve
+    from tailctl.ppc.pipeline import pipeline_from_config
+
+    cfg = load(None)
+    cfg = dataclasses.replace(
+        cfg, ppc=dataclasses.replace(cfg.ppc, models_dir=str(models_dir), mode="ppc-ahead",
+                                     ahead_ticks=5),
+        limits=dataclasses.replace(cfg.limits, min_kpa=90.0, max_kpa=110.0),
+    )
+    p = pipeline_from_config(cfg)
+    assert p.mode == "ppc-ahead" and p.lookahead == 5
+    out = _run(p, _circle(30))
+    assert out.min() >= 90.0 - 1e-4 and out.max() <= 110.0 + 1e-4
+    assert resolve(None) == SHIPPED_MODELS  # unset: the shipped models

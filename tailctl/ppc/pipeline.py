@@ -27,9 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
+from tailctl.config import Config
 from tailctl.ppc.chain import Chain, FusedChain, SeparateChain, TickOutput
 from tailctl.ppc.linear import LinearMap, LinearMapError
-from tailctl.ppc.models import LoadedNet, ModelError, load_net
+from tailctl.ppc.models import LoadedNet, ModelError, load_net, models_dir
 from tailctl.ppc.stream import StreamingSession
 
 MODES = ("ik-only", "ppc", "ppc-ahead", "ppc-ikp", "linear", "linear-ahead")
@@ -207,3 +208,10 @@ def open_pipeline(
     return Pipeline(load_models(directory), mode, min_kpa, max_kpa, fused=fused,
                     ahead_ticks=ahead_ticks)
 
+
+def pipeline_from_config(cfg: Config) -> Pipeline:
+    """The daemon's pipeline: ``ppc.models_dir`` (unset: the shipped models), ``ppc.mode``,
+    ``ppc.ahead_ticks``, clipped to ``limits``; `PipelineError` names what is wrong."""
+    directory = models_dir(cfg.resolve(cfg.ppc.models_dir) if cfg.ppc.models_dir else None)
+    return open_pipeline(directory, cfg.ppc.mode, cfg.limits.min_kpa, cfg.limits.max_kpa,
+                         ahead_ticks=cfg.ppc.ahead_ticks)
