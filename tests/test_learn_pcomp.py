@@ -52,7 +52,11 @@ def test_trajectories_cover_every_family_inside_the_workspace(nets):
     assert np.all((trajs.speed[~slow] >= 60) & (trajs.speed[~slow] <= 85))
     step = np.linalg.norm(np.diff(trajs.targets, axis=1), axis=2) / 0.02
     for k in range(len(trajs.targets)):
-        assert np.median(step[k]) == pytest.approx(trajs.speed[k], rel=0.1)
+        moving = step[k][step[k] > 1.0]  # slow polygons also dwell at their points
+        assert np.median(moving) == pytest.approx(trajs.speed[k], rel=0.1)
+    dwelling = (step < 1e-9).mean(axis=1)
+    polygons = np.isin(trajs.family, [1, 2])
+    assert np.all(dwelling[polygons & slow] > 0.2) and np.all(dwelling[~slow] == 0)
 
 
 def test_delta_p_is_bounded_and_lowers_the_loss_on_every_family(nets):

@@ -5,9 +5,10 @@ minimise the mean ‖FK(IK(T) + ΔP) − T‖² over a trajectory, |ΔP| ≤ 50 
 within the pressure limits), Adam, until the loss falls below 1e-4 (in units of FK's output
 std, i.e. ~1 % of the tip spread) or after 100 epochs. The trajectories are the paper's
 shapes (circle, hexagon, square) at non-static (60–85 mm/s) and quasi-static (12–17 mm/s)
-speeds, with radii, centres and phases drawn at random inside the workspace, plus random
-smooth curves. Each trajectory is a long stream from the zero state, cut into sequences of
-`SEQUENCE_TICKS` for counting; FK and IK run over it whole, as in the daemon.
+speeds (slow polygons dwell 1 s at three points per edge, paper §IV.C), with radii, centres
+and phases drawn at random inside the workspace, plus random smooth curves. Each trajectory
+is a long stream from the zero state, cut into sequences of `SEQUENCE_TICKS` for counting;
+FK and IK run over it whole, as in the daemon.
 """
 
 from __future__ import annotations
@@ -79,8 +80,13 @@ def one_trajectory(
         path = tr.circle(radius, speed, centre=centre, start_deg=rng.uniform(0, 360))
     else:
         sides = 6 if family == "hexagon" else 4
-        path = tr.polygon(sides, radius, speed, centre=centre,
-                          rotation_deg=rng.uniform(0, 360))
+        rotation = rng.uniform(0, 360)
+        if speed <= SLOW_SPEED[1]:
+            # Quasi-static as in the paper §IV.C: three points per edge, 1 s at each.
+            path = tr.quasi_static_polygon(sides, radius, speed, dwell_s=1.0, centre=centre,
+                                           rotation_deg=rotation)
+        else:
+            path = tr.polygon(sides, radius, speed, centre=centre, rotation_deg=rotation)
     if rng.random() < 0.5:
         path = path[::-1]
     return _window(path, ticks, rng)
