@@ -49,7 +49,10 @@ def _summary(ns: list[int]) -> tuple[float, float]:
     return float(np.median(us)), float(np.percentile(us, 99))
 
 
-BLOCK = 50
+#: Ticks per turn, and how many of them settle the caches before timing starts: after the
+#: window's turn the first streaming ticks take 2-4x longer, steady by about the tenth.
+BLOCK = 100
+SETTLE = 10
 TICK_S = trajectories.TICK_S
 
 
@@ -57,7 +60,7 @@ def bench(directory: str | Path, ticks: int = 2000, cold: int = 150,
           min_kpa: float = 40.0, max_kpa: float = 210.0) -> dict[str, float | int | str]:
     """Time ``ticks`` ticks of each method on a circle at 75 mm/s; figures in µs.
 
-    The methods take turns in blocks of `BLOCK` ticks (the first two of a block untimed), so
+    The methods take turns in blocks of `BLOCK` ticks (the first `SETTLE` untimed), so
     machine load hits them alike and each runs with its weights in cache, as a tick loop
     that runs nothing else would. ``cold`` more streaming ticks are timed each after a tick
     period of sleep, as in the daemon, where whatever else runs meanwhile evicts the weights
@@ -69,7 +72,7 @@ def bench(directory: str | Path, ticks: int = 2000, cold: int = 150,
     fused = FusedChain(stream["ik"], stream["fk"], stream["pcomp"], min_kpa, max_kpa)
     separate = SeparateChain(stream["ik"], stream["fk"], stream["pcomp"], min_kpa, max_kpa)
     window = WindowPPC(seq["ik"], seq["fk"], seq["pcomp"], min_kpa, max_kpa)
-    n_blocks = max(1, ticks // (BLOCK - 2))
+    n_blocks = max(1, -(-ticks // (BLOCK - SETTLE)))
     loop = trajectories.circle(repeat=2 + (n_blocks * BLOCK + cold + WINDOW) // 250)
     clock = time.perf_counter_ns
     methods = {
@@ -88,7 +91,7 @@ def bench(directory: str | Path, ticks: int = 2000, cold: int = 150,
                     t0 = clock()
                     step(i)
                     t1 = clock()
-                    if k >= 2:
+                    if k >= SETTLE:
                         times[name].append(t1 - t0)
         for i in range(cold):
             time.sleep(TICK_S)
