@@ -130,6 +130,7 @@ def run(cfg: Config, models_dir: Path, mode: str = "ppc", speed_mm_s: float = 75
                   runtime.daemon.inputs.request_stop, errors),
             daemon=True,
         )
+        rig.twin.step(rig.twin.dt)  # compile the twin's kernels before the clock starts
         runner.start()
         client.start()
         try:
