@@ -48,19 +48,15 @@ def bench_group(sub: Any) -> Any:
 
 
 def _pipeline(cfg: Config) -> tuple[Any, str | None]:
-    """The PPC pipeline for TARGET mode, or None and why not (PRESSURE mode still runs)."""
-    if cfg.ppc.models_dir is None:
-        return None, "no ppc.models_dir configured"
+    """The PPC pipeline for TARGET mode (shipped models unless ``ppc.models_dir`` is set), or
+    None and why not: PRESSURE mode runs either way."""
     from tailctl.ppc.models import ModelError
-    from tailctl.ppc.pipeline import PipelineError, open_pipeline
+    from tailctl.ppc.pipeline import PipelineError, pipeline_from_config
 
     try:
-        pipe = open_pipeline(
-            cfg.resolve(cfg.ppc.models_dir), cfg.ppc.mode, cfg.limits.min_kpa, cfg.limits.max_kpa
-        )
+        return pipeline_from_config(cfg), None
     except (PipelineError, ModelError, OSError) as exc:
         return None, f"ppc unavailable: {exc}"
-    return pipe, None
 
 
 def _recorder(cfg: Config, record: str | None) -> Recorder | None:
