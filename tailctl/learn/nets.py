@@ -28,12 +28,16 @@ class NetSpec:
     dropout: float = 0.5
 
 
-#: Paper Table I; IKP and the GRU variant use the IK sizes.
+#: IK rate measured on the twin: Table I's 0.015 left the IK LSTM in a state whose pressures
+#: track a 60 mm circle at 75 mm/s 3x worse in FK simulation (18 mm) than 0.002 (5 mm).
+IK_LR = 0.002
+
+#: Paper Table I sizes and FK / P-comp rates; IKP and the GRU variant use the IK sizes.
 TABLE_I = {
     "fk": NetSpec(164, 70, 0.015),
-    "ik": NetSpec(160, 196, 0.015),
-    "ikp": NetSpec(160, 196, 0.015),
-    "ik_gru": NetSpec(160, 196, 0.015, cell="gru"),
+    "ik": NetSpec(160, 196, IK_LR),
+    "ikp": NetSpec(160, 196, IK_LR),
+    "ik_gru": NetSpec(160, 196, IK_LR, cell="gru"),
     "pcomp": NetSpec(128, 64, 0.02),
 }
 
