@@ -9,11 +9,12 @@ from __future__ import annotations
 
 import argparse
 import shlex
+import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from tailctl.cli import EXIT_OK, UsageError, config_from_args
+from tailctl.cli import EXIT_FAULT, EXIT_OK, UsageError, config_from_args
 
 NET_CHOICES = ("fk", "ik", "ikp", "pcomp", "gru", "all")
 
@@ -44,10 +45,6 @@ def _command_line(words: Sequence[str], args: argparse.Namespace,
 def _record(args: argparse.Namespace) -> int:
     from tailctl.learn import acquire, protocol
 
-    if not args.sim:
-        raise UsageError("record: only --sim (the twin in lock-step) is available in this "
-                         "build; on a real tail record with `tailctl run --record DIR` and "
-                         "build the data set from that recording or from CSV")
     cfg = config_from_args(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -59,7 +56,6 @@ def _record(args: argparse.Namespace) -> int:
         if index in done:
             continue
         schedule = protocol.make_schedule(args.protocol, index, args.seed, args.cycles)
-        params = acquire.twin_params(args.randomise, args.seed, index)
         started = time.monotonic()
 
         def progress(i: int, n: int, index: int = index) -> None:
@@ -67,7 +63,17 @@ def _record(args: argparse.Namespace) -> int:
             print(f"\rset {index + 1:2d}/{args.sets} [{bar:<20}] {i}/{n} ticks",
                   end="", flush=True)
 
-        path = acquire.record_set_sim(cfg, schedule, out, params, args.seed + index, progress)
+        if args.sim:
+            params = acquire.twin_params(args.randomise, args.seed, index)
+            path = acquire.record_set_sim(cfg, schedule, out, params, args.seed + index,
+                                          progress)
+        else:
+            latency = None if args.mocap_latency is None else args.mocap_latency / 1e3
+            try:
+                path = acquire.record_set_live(cfg, schedule, out, latency, progress)
+            except OSError as exc:
+                print(f"\ntailctl: record: set {index} not recorded: {exc}", file=sys.stderr)
+                return EXIT_FAULT
         print(f"  -> {path} ({time.monotonic() - started:.1f} s)", flush=True)
     _say(f"record: {args.sets} sets of protocol {args.protocol!r} in {out} "
          f"({time.monotonic() - t0:.1f} s)")
@@ -209,7 +215,11 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     rec.add_argument("--cycles", type=int, default=60, help="1 s cycles per set (default 60)")
     rec.add_argument("--seed", type=int, default=0)
     rec.add_argument("--out", default="recordings", help="folder for set-NN recordings")
-    rec.add_argument("--sim", action="store_true", help="record the twin in lock-step")
+    rec.add_argument("--sim", action="store_true",
+                     help="record the twin in lock-step (default: the configured hardware, "
+                     "in real time, mocap as MOCAP datagrams to the daemon's port)")
+    rec.add_argument("--mocap-latency", type=float, metavar="MS",
+                     help="camera latency to declare in each recording's header")
     rec.add_argument("--no-randomise", dest="randomise", action="store_false",
                      help="twin with default parameters in every set (default: randomised)")
     rec.set_defaults(func=_record)

@@ -7,12 +7,20 @@ like MOCAP datagrams, so the camera latency is left for the data-set builder to 
 the daemon's recorder format stores both streams. A set is written to ``set-NN.partial`` and
 renamed to ``set-NN`` when complete, so an interrupted run resumes at the first missing set.
 Domain randomisation draws the twin's parameters per set.
+
+On a real tail (`record_set_live`) the same daemon runs in-process on the configured
+hardware, on its wall-clock deadline loop with its UDP server (the mocap host sends MOCAP
+datagrams to it), and a feeder thread hands it the schedule's set-points tick by tick; each
+set ends with the daemon's own stop (valves shut), so the next starts from a fresh daemon.
 """
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 import shutil
+import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -20,7 +28,8 @@ import numpy as np
 
 from tailctl.config import Config
 from tailctl.control.safety import Command
-from tailctl.daemon import Daemon, LockStep, TickRecord
+from tailctl.daemon import Daemon, LockStep, Runtime, TickRecord, recording_header
+from tailctl.hal.rig import open_hardware
 from tailctl.learn.protocol import Schedule
 from tailctl.sim.params import Randomisation, TwinParams, randomised
 from tailctl.sim.rig import SimRig
@@ -53,10 +62,7 @@ def record_set_sim(
     progress: Progress | None = None,
 ) -> Path:
     """Record one set on the twin into ``out/set-NN`` (atomically, via ``.partial``)."""
-    final = set_dir(out, schedule.set_index)
-    partial = final.with_name(final.name + ".partial")
-    if partial.exists():
-        shutil.rmtree(partial)
+    final, partial = _partial(out, schedule.set_index)
     header = {
         "source": "twin",
         "protocol": schedule.protocol,
@@ -98,3 +104,73 @@ def record_set_sim(
             raise OSError(f"{partial}: recording failed: {recorder.error}")
     partial.rename(final)
     return final
+
+
+def _partial(out: Path, index: int) -> tuple[Path, Path]:
+    final = set_dir(out, index)
+    partial = final.with_name(final.name + ".partial")
+    if partial.exists():
+        shutil.rmtree(partial)
+    return final, partial
+
+
+def record_set_live(
+    cfg: Config,
+    schedule: Schedule,
+    out: Path,
+    mocap_latency_s: float | None = None,
+    progress: Progress | None = None,
+) -> Path:
+    """Record one set on the configured hardware through a daemon running in this process."""
+    final, partial = _partial(out, schedule.set_index)
+    header = {**recording_header(cfg), "source": cfg.hardware.backend,
+              "protocol": schedule.protocol, "set_index": schedule.set_index,
+              "protocol_seed": schedule.seed}
+    if mocap_latency_s is not None:
+        header["mocap_latency_s"] = mocap_latency_s
+    recorder = Recorder(partial, header=header, chunk_s=cfg.recorder.chunk_s,
+                        rate_hz=cfg.control.rate_hz)
+    hardware = open_hardware(cfg)
+    try:
+        runtime = Runtime(cfg, hardware, recorder=recorder)
+        inputs = runtime.daemon.inputs
+        feeder = threading.Thread(target=_feed, name="protocol",
+                                  args=(runtime, schedule, progress), daemon=True)
+
+        async def main() -> int:
+            feeder.start()
+            return await runtime.run()
+
+        code = asyncio.run(main())
+        feeder.join()
+        if code != 0:
+            raise OSError(f"{partial}: the daemon stopped with a fault ({runtime.exit_reason})")
+        if inputs.stop != "set complete":
+            raise OSError(f"{partial}: recording interrupted ({inputs.stop})")
+    finally:
+        recorder.close()
+        hardware.close()
+    if recorder.error is not None:
+        raise OSError(f"{partial}: recording failed: {recorder.error}")
+    partial.rename(final)
+    return final
+
+
+def _feed(runtime: Runtime, schedule: Schedule, progress: Progress | None) -> None:
+    """Set-points on absolute deadlines, one per tick, then stop the daemon."""
+    daemon, inputs = runtime.daemon, runtime.daemon.inputs
+    while daemon.ticks == 0 and inputs.stop is None:
+        time.sleep(daemon.period / 4)
+    inputs.put_command(Command.RESUME, time.monotonic())
+    deadline = time.monotonic()
+    n = schedule.ticks
+    every = max(1, n // 20)
+    for i in range(n):
+        if inputs.stop is not None:  # SIGINT or a fault: leave the set incomplete
+            return
+        inputs.put_pressure(schedule.setpoints[i], time.monotonic())
+        if progress is not None and (i + 1) % every == 0:
+            progress(i + 1, n)
+        deadline += daemon.period
+        time.sleep(max(0.0, deadline - time.monotonic()))
+    inputs.request_stop("set complete")
