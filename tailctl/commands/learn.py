@@ -13,8 +13,13 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from tailctl.cli import EXIT_FAULT, EXIT_OK, UsageError, config_from_args
+
+if TYPE_CHECKING:  # torch-importing modules: only inside the handlers at run time
+    from tailctl.learn.nets import NetSpec
+    from tailctl.learn.train import TrainConfig
 
 NET_CHOICES = ("fk", "ik", "ikp", "pcomp", "gru", "all")
 
@@ -123,14 +128,14 @@ def _dataset_build(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------------------------- train
 
 
-def _train_config(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+def _train_config(args: argparse.Namespace) -> TrainConfig:
     from tailctl.learn.train import TrainConfig
 
     return TrainConfig(max_epochs=args.max_epochs, patience=args.patience,
                        max_seconds=args.max_seconds, seed=args.seed)
 
 
-def _spec(args: argparse.Namespace, name: str):  # type: ignore[no-untyped-def]
+def _spec(args: argparse.Namespace, name: str) -> NetSpec:
     import dataclasses
 
     from tailctl.learn.nets import TABLE_I
