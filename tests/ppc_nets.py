@@ -50,8 +50,13 @@ class StreamNet(nn.Module):
 
 def _norm(name: str) -> dict:
     ins, outs = md.feature_names(name)
-    stats = {"p": (P_MEAN, P_STD), "y": (T_MEAN, T_STD), "z": (T_MEAN, T_STD),
-             "e": (T_MEAN, T_STD), "d": (DP_MEAN, DP_STD)}
+    stats = {
+        "p": (P_MEAN, P_STD),
+        "y": (T_MEAN, T_STD),
+        "z": (T_MEAN, T_STD),
+        "e": (T_MEAN, T_STD),
+        "d": (DP_MEAN, DP_STD),
+    }
 
     def mean_std(names: list[str]) -> tuple[list[float], list[float]]:
         # Slightly different per feature so a swapped or truncated vector is detectable.
@@ -61,8 +66,13 @@ def _norm(name: str) -> dict:
 
     im, isd = mean_std(ins)
     om, osd = mean_std(outs)
-    return {"in_graph": True, "input_mean": im, "input_std": isd,
-            "output_mean": om, "output_std": osd}
+    return {
+        "in_graph": True,
+        "input_mean": im,
+        "input_std": isd,
+        "output_mean": om,
+        "output_std": osd,
+    }
 
 
 def metadata(name: str, hidden: int, fc1: int, cell: str = "lstm") -> md.ModelMetadata:
@@ -75,9 +85,14 @@ def metadata(name: str, hidden: int, fc1: int, cell: str = "lstm") -> md.ModelMe
         architecture={"cell": cell, "hidden": hidden, "fc1": fc1, "dropout": 0.5, "layers": 1},
         inputs=ins,
         outputs=outs,
-        onnx={"stream": f"{name}.onnx", "sequence": f"{name}.seq.onnx", "opset": 17,
-              "stream_inputs": ["x", *states],
-              "stream_outputs": ["y", *[s.replace("0", "1") for s in states]], "sha256": {}},
+        onnx={
+            "stream": f"{name}.onnx",
+            "sequence": f"{name}.seq.onnx",
+            "opset": 17,
+            "stream_inputs": ["x", *states],
+            "stream_outputs": ["y", *[s.replace("0", "1") for s in states]],
+            "sha256": {},
+        },
         state={"initial": "zeros", "shape": [1, 1, hidden]},
         normalisation=_norm(name),
         sample_period_s=md.SAMPLE_PERIOD_S,
@@ -107,12 +122,19 @@ def export_net(
     names_out = meta.onnx["stream_outputs"]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        for form, steps, axes in (("stream", 1, None),
-                                  ("sequence", 5, {"x": {1: "T"}, "y": {1: "T"}})):
+        for form, steps, axes in (
+            ("stream", 1, None),
+            ("sequence", 5, {"x": {1: "T"}, "y": {1: "T"}}),
+        ):
             torch.onnx.export(
-                net, (torch.zeros(1, steps, n_in), *states), str(directory / meta.onnx[form]),
-                input_names=names_in, output_names=names_out, dynamic_axes=axes,
-                opset_version=17, dynamo=False,
+                net,
+                (torch.zeros(1, steps, n_in), *states),
+                str(directory / meta.onnx[form]),
+                input_names=names_in,
+                output_names=names_out,
+                dynamic_axes=axes,
+                opset_version=17,
+                dynamo=False,
             )
     for form in ("stream", "sequence"):
         f = meta.onnx[form]
@@ -134,5 +156,10 @@ def export_set(
 
 
 #: Paper Table I sizes, for latency measurements.
-TABLE_I = {"fk": (164, 70), "ik": (160, 196), "ikp": (160, 196), "pcomp": (128, 64),
-           "ik_gru": (160, 196)}
+TABLE_I = {
+    "fk": (164, 70),
+    "ik": (160, 196),
+    "ikp": (160, 196),
+    "pcomp": (128, 64),
+    "ik_gru": (160, 196),
+}

@@ -85,8 +85,9 @@ def test_csv_import_any_channel_count_and_rate(tmp_path):
         f = tmp_path / f"run{k}.csv"
         _write_csv(f, rate_hz=200.0, channels=6)
         files.append(f)
-    ds = dsmod.from_csv(files, "ms", [f"p{k}" for k in range(6)], ["y", "z"], n_test=1,
-                        time_scale=1e-3)
+    ds = dsmod.from_csv(
+        files, "ms", [f"p{k}" for k in range(6)], ["y", "z"], n_test=1, time_scale=1e-3
+    )
     s = ds.sets[0]
     assert s.kpa.shape[1] == 6 and len(s) == 150  # 3 s at 50 Hz
     assert np.allclose(s.tip[:, 0], np.arange(150) * 0.02, atol=1e-3)
@@ -103,8 +104,16 @@ def test_csv_missing_column_is_named(tmp_path):
 
 def _dataset(n_sets: int = 5, n: int = 100) -> dsmod.Dataset:
     rng = np.random.default_rng(3)
-    sets = [dsmod.SetData(f"set-{i:02d}", rng.normal(100, 10, (n, 10)), rng.normal(0, 20, (n, 2)),
-                          np.full((n, 10), np.nan), 0.01 * i) for i in range(n_sets)]
+    sets = [
+        dsmod.SetData(
+            f"set-{i:02d}",
+            rng.normal(100, 10, (n, 10)),
+            rng.normal(0, 20, (n, 2)),
+            np.full((n, 10), np.nan),
+            0.01 * i,
+        )
+        for i in range(n_sets)
+    ]
     return dsmod.Dataset(sets, dsmod.choose_test_sets(n_sets, 2), source="test")
 
 
@@ -114,8 +123,13 @@ def test_save_load_round_trip_keeps_fingerprint(tmp_path):
     assert back.fingerprint() == ds.fingerprint()
     assert back.test == [3, 4] and back.train == [0, 1, 2]
     assert back.sets[2].latency_s == pytest.approx(0.02)
-    changed = dsmod.Dataset([*ds.sets[:-1], dsmod.SetData("x", ds.sets[-1].kpa + 1e-9,
-                             ds.sets[-1].tip, ds.sets[-1].setpoint)], ds.test)
+    changed = dsmod.Dataset(
+        [
+            *ds.sets[:-1],
+            dsmod.SetData("x", ds.sets[-1].kpa + 1e-9, ds.sets[-1].tip, ds.sets[-1].setpoint),
+        ],
+        ds.test,
+    )
     assert changed.fingerprint() != ds.fingerprint()
 
 

@@ -16,8 +16,23 @@ from tailctl.telemetry.recorder import read_recording
 
 def test_record_dataset_train_export_on_the_twin(tmp_path, capsys):
     rec, data, run, models = (tmp_path / n for n in ("rec", "data.npz", "run", "models"))
-    assert main(["record", "--sim", "--protocol", "paper", "--sets", "3", "--cycles", "4",
-                 "--out", str(rec)]) == 0
+    assert (
+        main(
+            [
+                "record",
+                "--sim",
+                "--protocol",
+                "paper",
+                "--sets",
+                "3",
+                "--cycles",
+                "4",
+                "--out",
+                str(rec),
+            ]
+        )
+        == 0
+    )
     first = read_recording(rec / "set-00")
     assert len(first) == 200 and len(first.mocap["t"]) > 400  # 50 Hz ticks, 120 Hz mocap
     assert np.all(first.ticks["state"][5:] == 2)  # RUN: the set-points were acted on
@@ -42,9 +57,33 @@ def test_record_dataset_train_export_on_the_twin(tmp_path, capsys):
     assert all(s.latency_s == 0.010 for s in ds.sets)
     assert all(0.0 < s.xcorr_lag_s <= 0.3 for s in ds.sets)
 
-    assert main(["train", "all", "--data", str(data), "--run", str(run), "--models",
-                 str(models), "--hidden", "8", "--fc1", "8", "--max-epochs", "2",
-                 "--trajectories", "8", "--traj-ticks", "64", "--threads", "1"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "all",
+                "--data",
+                str(data),
+                "--run",
+                str(run),
+                "--models",
+                str(models),
+                "--hidden",
+                "8",
+                "--fc1",
+                "8",
+                "--max-epochs",
+                "2",
+                "--trajectories",
+                "8",
+                "--traj-ticks",
+                "64",
+                "--threads",
+                "1",
+            ]
+        )
+        == 0
+    )
     for name in ("fk", "ik", "ikp", "ik_gru", "pcomp"):
         net = load_net(models, name)
         assert net.meta.data["fingerprint"] == ds.fingerprint()

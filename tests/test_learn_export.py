@@ -35,9 +35,13 @@ def small_fk():
     spec = dataclasses.replace(TABLE_I["fk"], hidden=12, fc1=10)
     torch.manual_seed(0)
     net = build("fk", x, y, spec)
-    fit(net, [(x[:1000], y[:1000])], [(x[1000:], y[1000:])],
+    fit(
+        net,
+        [(x[:1000], y[:1000])],
+        [(x[1000:], y[1000:])],
         TrainConfig(max_epochs=2, stream_ticks=200, window_ticks=50, batch=4),
-        log=lambda _m: None)
+        log=lambda _m: None,
+    )
     return net, x[1000:]
 
 
@@ -45,8 +49,16 @@ def small_fk():
 def exported(small_fk, tmp_path_factory):
     net, x_test = small_fk
     out = tmp_path_factory.mktemp("models")
-    meta = ex.export(net, "fk", out, x_test[:50], {"fingerprint": "sha256:test"},
-                     {"y_mm": 1.0, "z_mm": 1.0}, [{"y_mm": 2.0, "z_mm": 3.0}], "tailctl test")
+    meta = ex.export(
+        net,
+        "fk",
+        out,
+        x_test[:50],
+        {"fingerprint": "sha256:test"},
+        {"y_mm": 1.0, "z_mm": 1.0},
+        [{"y_mm": 2.0, "z_mm": 3.0}],
+        "tailctl test",
+    )
     return out, meta, x_test
 
 
@@ -103,8 +115,16 @@ def test_gru_exports_with_hidden_state_only(tmp_path):
     kpa, tip = _synthetic(300, rng)
     spec = dataclasses.replace(TABLE_I["ik_gru"], hidden=6, fc1=5)
     net = build("ik_gru", tip, kpa, spec)
-    meta = ex.export(net, "ik_gru", tmp_path, tip[:30], {"fingerprint": "x"}, {"kpa": 1.0},
-                     [{"kpa": 1.0}], "tailctl test")
+    meta = ex.export(
+        net,
+        "ik_gru",
+        tmp_path,
+        tip[:30],
+        {"fingerprint": "x"},
+        {"kpa": 1.0},
+        [{"kpa": 1.0}],
+        "tailctl test",
+    )
     assert meta.onnx["stream_inputs"] == ["x", "h0"]
     sess = ex._session(tmp_path / "ik_gru.onnx")
     assert [i.name for i in sess.get_inputs()] == ["x", "h0"]

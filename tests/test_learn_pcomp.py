@@ -79,8 +79,9 @@ def test_a_tight_bound_is_respected_even_when_the_optimum_lies_beyond_it(nets):
     trajs = pcomp.make_trajectories(4, 60, ws, seed=2)
     target = torch.as_tensor(trajs.targets, dtype=torch.float32)
     p_md = pcomp.run_batch(ik, target)
-    dp, start, end, ran = pcomp.optimise_batch(fk, p_md, target, (40.0, 210.0), max_dp=2.0,
-                                               epochs=20)
+    dp, start, end, ran = pcomp.optimise_batch(
+        fk, p_md, target, (40.0, 210.0), max_dp=2.0, epochs=20
+    )
     assert float(dp.abs().max()) <= 2.0 + 1e-6
     assert float(dp.abs().max()) == pytest.approx(2.0, abs=1e-3)  # the bound is active
     assert ran == 20 and float(end.mean()) < float(start.mean())

@@ -52,7 +52,8 @@ def test_one_set_through_the_running_daemon_with_mocap_datagrams(tmp_path):
     assert states[-1] == int(State.SAFE)  # the set ends with the daemon's stop
     # Every set-point the daemon acted on is the schedule's, both cycles in order.
     sp = rec.ticks["setpoint"][run]
-    cycle = [int(schedule.cycle[np.flatnonzero(np.all(schedule.setpoints == r, axis=1))[0]])
-             for r in sp]
+    cycle = [
+        int(schedule.cycle[np.flatnonzero(np.all(schedule.setpoints == r, axis=1))[0]]) for r in sp
+    ]
     assert cycle == sorted(cycle) and set(cycle) == {0, 1}
     assert len(rec.mocap["t"]) > 150 and np.all(rec.mocap["yz"][:, 1] == -1.0)

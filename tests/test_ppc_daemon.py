@@ -77,8 +77,12 @@ def test_bad_model_at_start_refuses_target_mode_and_pressure_still_works(
 
 def _fk_stream(models) -> StreamingSession:  # type: ignore[no-untyped-def]
     fk = models.nets["fk"]
-    return StreamingSession(fk.session, dict(zip(fk.state_inputs, fk.state_outputs, strict=True)),
-                            dict.fromkeys(fk.state_inputs, fk.state_shape), ["y"])
+    return StreamingSession(
+        fk.session,
+        dict(zip(fk.state_inputs, fk.state_outputs, strict=True)),
+        dict.fromkeys(fk.state_inputs, fk.state_shape),
+        ["y"],
+    )
 
 
 @pytest.mark.parametrize("mode", ["ppc", "ppc-ikp"])
@@ -92,8 +96,11 @@ def test_daemon_setpoints_are_the_pipeline_outputs(good: Path, mode: str) -> Non
     traj = _circle(80)
     la = reference.lookahead
     with SimRig(cfg) as rig:
-        daemon = Daemon(rig.cfg, rig.hardware,
-                        pipeline=Pipeline(models, mode, cfg.limits.min_kpa, cfg.limits.max_kpa))
+        daemon = Daemon(
+            rig.cfg,
+            rig.hardware,
+            pipeline=Pipeline(models, mode, cfg.limits.min_kpa, cfg.limits.max_kpa),
+        )
         steps = LockStep(daemon, rig.twin.step)
         daemon.inputs.put_command(Command.RESUME, steps.now)
         for i in range(60):
@@ -102,8 +109,9 @@ def test_daemon_setpoints_are_the_pipeline_outputs(good: Path, mode: str) -> Non
             want = reference.step(i, traj[i], traj[i + la]).p_cp
             assert record.state is State.RUN
             assert record.target == pytest.approx(tuple(traj[i]))
-            np.testing.assert_allclose(record.setpoints, clamp_setpoints(want, cfg.limits),
-                                       atol=1e-4)
+            np.testing.assert_allclose(
+                record.setpoints, clamp_setpoints(want, cfg.limits), atol=1e-4
+            )
             (est,) = fk.step({"x": record.kpa.astype(np.float32).reshape(1, 1, -1)})
             np.testing.assert_allclose(record.estimate, est.ravel(), atol=1e-4)
 
@@ -113,8 +121,11 @@ def test_resume_after_hold_restarts_the_streaming_state(good: Path) -> None:
     models = load_models(good)
     traj = _circle(200)
     with SimRig(cfg) as rig:
-        daemon = Daemon(rig.cfg, rig.hardware,
-                        pipeline=Pipeline(models, "ppc", cfg.limits.min_kpa, cfg.limits.max_kpa))
+        daemon = Daemon(
+            rig.cfg,
+            rig.hardware,
+            pipeline=Pipeline(models, "ppc", cfg.limits.min_kpa, cfg.limits.max_kpa),
+        )
         steps = LockStep(daemon, rig.twin.step)
         daemon.inputs.put_command(Command.RESUME, steps.now)
         for i in range(30):
@@ -130,5 +141,6 @@ def test_resume_after_hold_restarts_the_streaming_state(good: Path) -> None:
             record = steps.tick()
             assert record.state is State.RUN
             want = fresh.step(k, traj[100 + k], traj[100 + k]).p_cp
-            np.testing.assert_allclose(record.setpoints, clamp_setpoints(want, cfg.limits),
-                                       atol=1e-4)
+            np.testing.assert_allclose(
+                record.setpoints, clamp_setpoints(want, cfg.limits), atol=1e-4
+            )

@@ -18,8 +18,9 @@ def models_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_a_square_streamed_over_udp_is_tracked_and_scored(models_dir: Path) -> None:
-    (result,) = demo.run(load(None), models_dir, "ppc", speed_mm_s=85.0, loops=1,
-                         shapes=("square",))
+    (result,) = demo.run(
+        load(None), models_dir, "ppc", speed_mm_s=85.0, loops=1, shapes=("square",)
+    )
     run = result.run
     p = evaluate.plan(evaluate.Case("square", 85.0, 1))
     n = p.scored.stop - p.scored.start

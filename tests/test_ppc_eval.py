@@ -54,8 +54,9 @@ def test_fk_sim_feeds_the_setpoints_to_the_fk_net(models_dir: Path) -> None:
     ik, fk = (load_net(models_dir, n) for n in ("ik", "fk"))
     chain = FusedChain(ik, None, None, 40.0, 210.0)
     # Reproduce by hand: IK set-points (clipped), then FK of them from a zero state.
-    fk_stream = StreamingSession(fk.session, {"h0": "h1", "c0": "c1"},
-                                 {"h0": fk.state_shape, "c0": fk.state_shape}, ["y"])
+    fk_stream = StreamingSession(
+        fk.session, {"h0": "h1", "c0": "c1"}, {"h0": fk.state_shape, "c0": fk.state_shape}, ["y"]
+    )
     out = []
     for t in p.targets:
         pc = chain.step(t, t).p_cp
@@ -77,8 +78,15 @@ def test_closed_loop_run_and_report(models_dir: Path, tmp_path: Path) -> None:
     # The twin moved: the achieved path is not the rest pose repeated.
     assert np.ptp(cl.achieved, axis=0).max() > 1.0
     row = cl.row()
-    assert set(row) >= {"where", "shape", "speed_mm_s", "mode", "rmse_y_mm", "rmse_z_mm",
-                        "nrmse_pct"}
+    assert set(row) >= {
+        "where",
+        "shape",
+        "speed_mm_s",
+        "mode",
+        "rmse_y_mm",
+        "rmse_z_mm",
+        "nrmse_pct",
+    }
     assert row["where"] == "closed_loop"
     written = report.write(runs, tmp_path / "rep")
     names = {p.name for p in written}
@@ -91,10 +99,23 @@ def test_closed_loop_run_and_report(models_dir: Path, tmp_path: Path) -> None:
     assert "| hexagon | 85 | ppc |" in (tmp_path / "rep" / "eval.md").read_text()
 
 
-def test_eval_cli_json_lines(models_dir: Path, tmp_path: Path,
-                             capsys: pytest.CaptureFixture[str]) -> None:
-    code = main(["eval", "--json", "--models", str(models_dir), "--out", str(tmp_path),
-                 "--speeds", "70", "--loops", "1"])
+def test_eval_cli_json_lines(
+    models_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code = main(
+        [
+            "eval",
+            "--json",
+            "--models",
+            str(models_dir),
+            "--out",
+            str(tmp_path),
+            "--speeds",
+            "70",
+            "--loops",
+            "1",
+        ]
+    )
     assert code == 0
     lines = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
     assert {r["where"] for r in lines} == {"fk_sim"}
@@ -118,8 +139,14 @@ def test_window_method_equals_streaming_from_zero_state(models_dir: Path) -> Non
 
 def test_bench_reports_the_documented_keys(models_dir: Path) -> None:
     figures = bench(models_dir, ticks=60, cold=10)
-    for key in ("stream_median_us", "stream_p99_us", "window_median_us", "window_p99_us",
-                "stream_cold_median_us"):
+    for key in (
+        "stream_median_us",
+        "stream_p99_us",
+        "window_median_us",
+        "window_p99_us",
+        "stream_cold_median_us",
+    ):
         assert figures[key] > 0
     assert figures["ratio"] == pytest.approx(
-        figures["window_median_us"] / figures["stream_median_us"], rel=0.02)
+        figures["window_median_us"] / figures["stream_median_us"], rel=0.02
+    )

@@ -90,8 +90,15 @@ def test_fit_rejects_bad_input() -> None:
 
 def test_fit_dataset_uses_only_the_training_sets() -> None:
     t, p, w = _data(300)
-    sets = [SetData(f"s{i}", p[i * 100 : (i + 1) * 100], t[i * 100 : (i + 1) * 100],
-                    np.full((100, 10), np.nan)) for i in range(3)]
+    sets = [
+        SetData(
+            f"s{i}",
+            p[i * 100 : (i + 1) * 100],
+            t[i * 100 : (i + 1) * 100],
+            np.full((100, 10), np.nan),
+        )
+        for i in range(3)
+    ]
     # The test set is wildly off the map: fitting on it would wreck the coefficients.
     sets[2] = dataclasses.replace(sets[2], kpa=sets[2].kpa + 500.0)
     m = fit_dataset(Dataset(sets, test=[2]), alpha=1e-9)

@@ -55,8 +55,10 @@ def test_streaming_steps_equal_one_sequence_run(good: Path) -> None:
     """The state carried tick to tick gives the same outputs as the whole window at once."""
     stream, seq = load_net(good, "ik"), load_net(good, "ik", "sequence")
     steps = StreamingSession(
-        stream.session, {"h0": "h1", "c0": "c1"},
-        {"h0": stream.state_shape, "c0": stream.state_shape}, ["y"],
+        stream.session,
+        {"h0": "h1", "c0": "c1"},
+        {"h0": stream.state_shape, "c0": stream.state_shape},
+        ["y"],
     )
     t = np.arange(30)
     x = np.stack((60 * np.cos(t / 5), 60 * np.sin(t / 5)), axis=1).astype(np.float32)
@@ -98,8 +100,10 @@ def test_checksum_mismatch_is_corruption(models: Path) -> None:
 
 def test_unparsable_onnx_even_with_matching_checksum(models: Path) -> None:
     (models / "ik.onnx").write_bytes(b"this is not a protobuf")
-    _edit_json(models / "ik.json",
-               lambda d: d["onnx"]["sha256"].update({"ik.onnx": sha256_file(models / "ik.onnx")}))
+    _edit_json(
+        models / "ik.json",
+        lambda d: d["onnx"]["sha256"].update({"ik.onnx": sha256_file(models / "ik.onnx")}),
+    )
     with pytest.raises(ModelError, match="not a valid ONNX model"):
         load_net(models, "ik")
 
@@ -110,8 +114,7 @@ def test_hidden_size_mismatch(models: Path) -> None:
     other.mkdir()
     export_net(other, "fk", hidden=12, fc1=6)
     shutil.copy(other / "fk.onnx", models / "fk.onnx")
-    _edit_json(models / "fk.json",
-               lambda d: d["onnx"]["sha256"].pop("fk.onnx"))
+    _edit_json(models / "fk.json", lambda d: d["onnx"]["sha256"].pop("fk.onnx"))
     with pytest.raises(ModelError, match=r"input 'h0' has shape \[1, 1, 12\].*\[1, 1, 8\]"):
         load_net(models, "fk")
 

@@ -34,8 +34,10 @@ def _circle(n: int, phase: float = 0.0) -> np.ndarray:
 def _net_stream(models, name: str) -> StreamingSession:  # type: ignore[no-untyped-def]
     net = models.nets[name]
     return StreamingSession(
-        net.session, dict(zip(net.state_inputs, net.state_outputs, strict=True)),
-        dict.fromkeys(net.state_inputs, net.state_shape), ["y"],
+        net.session,
+        dict(zip(net.state_inputs, net.state_outputs, strict=True)),
+        dict.fromkeys(net.state_inputs, net.state_shape),
+        ["y"],
     )
 
 
@@ -268,8 +270,10 @@ def test_pipeline_from_config_uses_the_configured_folder_mode_and_limits(
 
     cfg = load(None)
     cfg = dataclasses.replace(
-        cfg, ppc=dataclasses.replace(cfg.ppc, models_dir=str(models_dir), mode="ppc-ahead",
-                                     ahead_ticks=5),
+        cfg,
+        ppc=dataclasses.replace(
+            cfg.ppc, models_dir=str(models_dir), mode="ppc-ahead", ahead_ticks=5
+        ),
         limits=dataclasses.replace(cfg.limits, min_kpa=90.0, max_kpa=110.0),
     )
     p = pipeline_from_config(cfg)

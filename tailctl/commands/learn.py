@@ -28,8 +28,9 @@ def _say(msg: str) -> None:
     print(msg, flush=True)
 
 
-def _command_line(words: Sequence[str], args: argparse.Namespace,
-                  options: Sequence[tuple[str, str]]) -> str:
+def _command_line(
+    words: Sequence[str], args: argparse.Namespace, options: Sequence[tuple[str, str]]
+) -> str:
     """The exact command that reproduces this run, every option spelt out."""
     parts = ["tailctl", *words]
     for flag, attr in options:
@@ -65,13 +66,11 @@ def _record(args: argparse.Namespace) -> int:
 
         def progress(i: int, n: int, index: int = index) -> None:
             bar = "#" * (20 * i // n)
-            print(f"\rset {index + 1:2d}/{args.sets} [{bar:<20}] {i}/{n} ticks",
-                  end="", flush=True)
+            print(f"\rset {index + 1:2d}/{args.sets} [{bar:<20}] {i}/{n} ticks", end="", flush=True)
 
         if args.sim:
             params = acquire.twin_params(args.randomise, args.seed, index)
-            path = acquire.record_set_sim(cfg, schedule, out, params, args.seed + index,
-                                          progress)
+            path = acquire.record_set_sim(cfg, schedule, out, params, args.seed + index, progress)
         else:
             latency = None if args.mocap_latency is None else args.mocap_latency / 1e3
             try:
@@ -80,8 +79,10 @@ def _record(args: argparse.Namespace) -> int:
                 print(f"\ntailctl: record: set {index} not recorded: {exc}", file=sys.stderr)
                 return EXIT_FAULT
         print(f"  -> {path} ({time.monotonic() - started:.1f} s)", flush=True)
-    _say(f"record: {args.sets} sets of protocol {args.protocol!r} in {out} "
-         f"({time.monotonic() - t0:.1f} s)")
+    _say(
+        f"record: {args.sets} sets of protocol {args.protocol!r} in {out} "
+        f"({time.monotonic() - t0:.1f} s)"
+    )
     return EXIT_OK
 
 
@@ -95,16 +96,25 @@ def _dataset_build(args: argparse.Namespace) -> int:
     if args.csv:
         if not (args.time_col and args.pressure_cols and args.tip_cols):
             raise UsageError("dataset build --csv needs --time-col, --pressure-cols, --tip-cols")
-        ds = dsmod.from_csv(sources, args.time_col, args.pressure_cols.split(","),
-                            args.tip_cols.split(","), args.test_sets, args.time_scale)
+        ds = dsmod.from_csv(
+            sources,
+            args.time_col,
+            args.pressure_cols.split(","),
+            args.tip_cols.split(","),
+            args.test_sets,
+            args.time_scale,
+        )
     else:
         dirs: list[Path] = []
         for p in sources:
             if (p / "header.json").is_file():
                 dirs.append(p)
             else:
-                dirs += sorted(d for d in p.glob("set-*") if (d / "header.json").is_file()
-                               and not d.name.endswith(".partial"))
+                dirs += sorted(
+                    d
+                    for d in p.glob("set-*")
+                    if (d / "header.json").is_file() and not d.name.endswith(".partial")
+                )
         if not dirs:
             raise UsageError(f"dataset build: no recordings in {[str(s) for s in sources]}")
         latency: str | float = args.mocap_latency
@@ -112,15 +122,20 @@ def _dataset_build(args: argparse.Namespace) -> int:
             try:
                 latency = float(latency) / 1e3
             except ValueError:
-                raise UsageError(f"--mocap-latency {latency!r}: give ms or one of "
-                                 f"{dsmod.LATENCY_MODES}") from None
+                raise UsageError(
+                    f"--mocap-latency {latency!r}: give ms or one of {dsmod.LATENCY_MODES}"
+                ) from None
         ds = dsmod.from_recordings(dirs, args.test_sets, latency, source=args.source)
     path = ds.save(args.out)
     info = dsmod.summary(ds)
-    _say(f"dataset: {info['sets']} sets, {info['ticks']} ticks at 50 Hz; train {info['train']}"
-         f", test {info['test']}")
-    _say(f"dataset: mocap latency removed (ms) {info['latency_ms']}; pressure->motion lag by "
-         f"cross-correlation (ms) {info['xcorr_lag_ms']}")
+    _say(
+        f"dataset: {info['sets']} sets, {info['ticks']} ticks at 50 Hz; train {info['train']}"
+        f", test {info['test']}"
+    )
+    _say(
+        f"dataset: mocap latency removed (ms) {info['latency_ms']}; pressure->motion lag by "
+        f"cross-correlation (ms) {info['xcorr_lag_ms']}"
+    )
     _say(f"dataset: {path} ({info['fingerprint']})")
     return EXIT_OK
 
@@ -131,8 +146,12 @@ def _dataset_build(args: argparse.Namespace) -> int:
 def _train_config(args: argparse.Namespace) -> TrainConfig:
     from tailctl.learn.train import TrainConfig
 
-    return TrainConfig(max_epochs=args.max_epochs, patience=args.patience,
-                       max_seconds=args.max_seconds, seed=args.seed)
+    return TrainConfig(
+        max_epochs=args.max_epochs,
+        patience=args.patience,
+        max_seconds=args.max_seconds,
+        seed=args.seed,
+    )
 
 
 def _spec(args: argparse.Namespace, name: str) -> NetSpec:
@@ -148,11 +167,20 @@ def _spec(args: argparse.Namespace, name: str) -> NetSpec:
     return spec
 
 
-TRAIN_OPTIONS = (("--data", "data"), ("--run", "run"), ("--models", "models"),
-                 ("--seed", "seed"), ("--max-epochs", "max_epochs"), ("--patience", "patience"),
-                 ("--max-seconds", "max_seconds"), ("--hidden", "hidden"), ("--fc1", "fc1"),
-                 ("--trajectories", "trajectories"), ("--traj-ticks", "traj_ticks"),
-                 ("--threads", "threads"))
+TRAIN_OPTIONS = (
+    ("--data", "data"),
+    ("--run", "run"),
+    ("--models", "models"),
+    ("--seed", "seed"),
+    ("--max-epochs", "max_epochs"),
+    ("--patience", "patience"),
+    ("--max-seconds", "max_seconds"),
+    ("--hidden", "hidden"),
+    ("--fc1", "fc1"),
+    ("--trajectories", "trajectories"),
+    ("--traj-ticks", "traj_ticks"),
+    ("--threads", "threads"),
+)
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -168,19 +196,20 @@ def _train(args: argparse.Namespace) -> int:
     command = _command_line(["train", args.net], args, TRAIN_OPTIONS)
     cfg = _train_config(args)
     pcfg = pipeline.PcompConfig(trajectories=args.trajectories, ticks=args.traj_ticks)
-    names = pipeline.ALL_NETS if args.net == "all" else ("ik_gru" if args.net == "gru"
-                                                         else args.net,)
+    names = (
+        pipeline.ALL_NETS if args.net == "all" else ("ik_gru" if args.net == "gru" else args.net,)
+    )
     infos, seconds = {}, {}
     t_all = time.monotonic()
     for name in names:
         t0 = time.monotonic()
         _say(f"train {name}: {len(ds.train)} training sets, {len(ds.test)} test sets")
         if name == "pcomp":
-            infos[name] = pipeline.train_pcomp(ds, run, cfg, pcfg, command,
-                                               _spec(args, name), _say)
+            infos[name] = pipeline.train_pcomp(ds, run, cfg, pcfg, command, _spec(args, name), _say)
         else:
-            infos[name] = pipeline.train_recorded(name, ds, run, cfg, command,
-                                                  _spec(args, name), _say)
+            infos[name] = pipeline.train_recorded(
+                name, ds, run, cfg, command, _spec(args, name), _say
+            )
         seconds[name] = time.monotonic() - t0
     _say(f"train: {', '.join(names)} in {time.monotonic() - t_all:.1f} s; checkpoints in {run}")
     if args.net == "all":
@@ -213,40 +242,60 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    rec = sub.add_parser("record", parents=[common],
-                         help="run an acquisition protocol through the daemon and record it")
+    rec = sub.add_parser(
+        "record",
+        parents=[common],
+        help="run an acquisition protocol through the daemon and record it",
+    )
     rec.add_argument("--protocol", choices=("paper", "chirp", "steps"), default="paper")
     rec.add_argument("--sets", type=int, default=18, help="number of sets (default 18)")
     rec.add_argument("--cycles", type=int, default=60, help="1 s cycles per set (default 60)")
     rec.add_argument("--seed", type=int, default=0)
     rec.add_argument("--out", default="recordings", help="folder for set-NN recordings")
-    rec.add_argument("--sim", action="store_true",
-                     help="record the twin in lock-step (default: the configured hardware, "
-                     "in real time, mocap as MOCAP datagrams to the daemon's port)")
-    rec.add_argument("--mocap-latency", type=float, metavar="MS",
-                     help="camera latency to declare in each recording's header")
-    rec.add_argument("--no-randomise", dest="randomise", action="store_false",
-                     help="twin with default parameters in every set (default: randomised)")
+    rec.add_argument(
+        "--sim",
+        action="store_true",
+        help="record the twin in lock-step (default: the configured hardware, "
+        "in real time, mocap as MOCAP datagrams to the daemon's port)",
+    )
+    rec.add_argument(
+        "--mocap-latency",
+        type=float,
+        metavar="MS",
+        help="camera latency to declare in each recording's header",
+    )
+    rec.add_argument(
+        "--no-randomise",
+        dest="randomise",
+        action="store_false",
+        help="twin with default parameters in every set (default: randomised)",
+    )
     rec.set_defaults(func=_record)
 
     ds = sub.add_parser("dataset", help="training data sets")
     ds_sub = ds.add_subparsers(dest="dataset_verb", metavar="VERB")
     ds_sub.required = True
-    build = ds_sub.add_parser("build", parents=[common],
-                              help="recordings (or CSV files) -> synchronised 50 Hz data set")
-    build.add_argument("sources", nargs="+",
-                       help="recording folders, folders of set-NN recordings, or CSV files")
+    build = ds_sub.add_parser(
+        "build", parents=[common], help="recordings (or CSV files) -> synchronised 50 Hz data set"
+    )
+    build.add_argument(
+        "sources", nargs="+", help="recording folders, folders of set-NN recordings, or CSV files"
+    )
     build.add_argument("--out", required=True, help="data set file (.npz)")
     build.add_argument("--test-sets", type=int, default=3, help="last N sets are test sets")
-    build.add_argument("--mocap-latency", default="auto",
-                       help="mocap latency to remove: ms, 'header' (declared by the mocap "
-                       "source), 'xcorr' (cross-correlation: camera latency + the tail's "
-                       "response lag), 'auto' (header if declared, else xcorr; default)")
+    build.add_argument(
+        "--mocap-latency",
+        default="auto",
+        help="mocap latency to remove: ms, 'header' (declared by the mocap "
+        "source), 'xcorr' (cross-correlation: camera latency + the tail's "
+        "response lag), 'auto' (header if declared, else xcorr; default)",
+    )
     build.add_argument("--source", default="", help="free text stored in the data set")
     build.add_argument("--csv", action="store_true", help="sources are CSV files")
     build.add_argument("--time-col", help="CSV: time column")
-    build.add_argument("--time-scale", type=float, default=1.0,
-                       help="CSV: seconds per time unit (0.001 for ms)")
+    build.add_argument(
+        "--time-scale", type=float, default=1.0, help="CSV: seconds per time unit (0.001 for ms)"
+    )
     build.add_argument("--pressure-cols", help="CSV: comma-separated pressure columns, in order")
     build.add_argument("--tip-cols", help="CSV: the Y and Z columns, comma-separated")
     build.set_defaults(func=_dataset_build)
@@ -267,8 +316,11 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     tr.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     tr.set_defaults(func=_train)
 
-    ex = sub.add_parser("export", parents=[common],
-                        help="checkpoints -> ONNX (streaming + sequence) + metadata JSON")
+    ex = sub.add_parser(
+        "export",
+        parents=[common],
+        help="checkpoints -> ONNX (streaming + sequence) + metadata JSON",
+    )
     ex.add_argument("names", nargs="*", help="nets to export (default: every checkpoint)")
     ex.add_argument("--run", default="runs/latest")
     ex.add_argument("--out", default="models")

@@ -48,9 +48,13 @@ def _eval(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps(row), flush=True)
         else:
-            print(f"{row['where']:<11} {row['shape']:<10} {row['speed_mm_s']:>5g} mm/s "
-                  f"{report._label(row):<16} Y {row['rmse_y_mm']:6.2f}  Z {row['rmse_z_mm']:6.2f}"
-                  f"  nRMSE {row['nrmse_pct']:5.2f} %", file=sys.stderr, flush=True)
+            print(
+                f"{row['where']:<11} {row['shape']:<10} {row['speed_mm_s']:>5g} mm/s "
+                f"{report._label(row):<16} Y {row['rmse_y_mm']:6.2f}  Z {row['rmse_z_mm']:6.2f}"
+                f"  nRMSE {row['nrmse_pct']:5.2f} %",
+                file=sys.stderr,
+                flush=True,
+            )
 
     try:
         runs = evaluate.run_suite(models, cfg, _speeds(args.speeds), args.loops, progress)
@@ -60,8 +64,11 @@ def _eval(args: argparse.Namespace) -> int:
     written = report.write(runs, Path(args.out))
     if not args.json:
         print(report.markdown(runs))
-    print(f"tailctl eval: wrote {', '.join(str(p) for p in written[:2])} and "
-          f"{len(written) - 2} plots in {args.out}", file=sys.stderr)
+    print(
+        f"tailctl eval: wrote {', '.join(str(p) for p in written[:2])} and "
+        f"{len(written) - 2} plots in {args.out}",
+        file=sys.stderr,
+    )
     return EXIT_OK
 
 
@@ -71,8 +78,11 @@ def _demo(args: argparse.Namespace) -> int:
     directory = _models_path(args)
     cfg = config_from_args(args)
     mode = args.mode or cfg.ppc.mode
-    print(f"tailctl demo: daemon on the twin, PPC mode {mode}, models {directory}; "
-          f"streaming {', '.join(demo.SHAPES)} at {args.speed:g} mm/s over UDP…", flush=True)
+    print(
+        f"tailctl demo: daemon on the twin, PPC mode {mode}, models {directory}; "
+        f"streaming {', '.join(demo.SHAPES)} at {args.speed:g} mm/s over UDP…",
+        flush=True,
+    )
     try:
         results = demo.run(cfg, directory, mode, args.speed, args.loops, args.port)
     except (ModelError, PipelineError) as exc:
@@ -81,8 +91,11 @@ def _demo(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for r in results:
-        report.plot([r.run], out / f"demo_{r.run.case.shape}.png",
-                    f"tailctl demo over UDP: {r.run.case.shape} at {args.speed:g} mm/s")
+        report.plot(
+            [r.run],
+            out / f"demo_{r.run.case.shape}.png",
+            f"tailctl demo over UDP: {r.run.case.shape} at {args.speed:g} mm/s",
+        )
     print(demo.table(results))
     print(f"plots: {', '.join(str(out / f'demo_{s}.png') for s in demo.SHAPES)}")
     return EXIT_OK
@@ -93,22 +106,34 @@ def _bench(args: argparse.Namespace) -> int:
 
     cfg = config_from_args(args)
     try:
-        figures = bench(_models_path(args), ticks=args.ticks,
-                        min_kpa=cfg.limits.min_kpa, max_kpa=cfg.limits.max_kpa)
+        figures = bench(
+            _models_path(args),
+            ticks=args.ticks,
+            min_kpa=cfg.limits.min_kpa,
+            max_kpa=cfg.limits.max_kpa,
+        )
     except ModelError as exc:
         print(f"tailctl: bench ppc: {exc}", file=sys.stderr)
         return EXIT_FAULT
     if args.json:
         print(json.dumps(figures))
     else:
-        print(f"streaming PPC  median {figures['stream_median_us']:8.1f} µs   "
-              f"p99 {figures['stream_p99_us']:8.1f} µs   (one fused run() per tick)")
-        print(f"  separate     median {figures['separate_median_us']:8.1f} µs   "
-              f"p99 {figures['separate_p99_us']:8.1f} µs   (three sessions)")
-        print(f"  cold cache   median {figures['stream_cold_median_us']:8.1f} µs   "
-              f"p99 {figures['stream_cold_p99_us']:8.1f} µs   (after sleeping a tick period)")
-        print(f"window method  median {figures['window_median_us']:8.1f} µs   "
-              f"p99 {figures['window_p99_us']:8.1f} µs   ({figures['window']} samples)")
+        print(
+            f"streaming PPC  median {figures['stream_median_us']:8.1f} µs   "
+            f"p99 {figures['stream_p99_us']:8.1f} µs   (one fused run() per tick)"
+        )
+        print(
+            f"  separate     median {figures['separate_median_us']:8.1f} µs   "
+            f"p99 {figures['separate_p99_us']:8.1f} µs   (three sessions)"
+        )
+        print(
+            f"  cold cache   median {figures['stream_cold_median_us']:8.1f} µs   "
+            f"p99 {figures['stream_cold_p99_us']:8.1f} µs   (after sleeping a tick period)"
+        )
+        print(
+            f"window method  median {figures['window_median_us']:8.1f} µs   "
+            f"p99 {figures['window_p99_us']:8.1f} µs   ({figures['window']} samples)"
+        )
         print(f"ratio {figures['ratio']:.1f}×   models {figures['models']} ({figures['sizes']})")
     return EXIT_OK
 
@@ -122,36 +147,54 @@ def _baseline(args: argparse.Namespace) -> int:
     except DatasetError as exc:
         print(f"tailctl: baseline: {exc}", file=sys.stderr)
         return EXIT_FAULT
-    command = " ".join(["tailctl", "baseline", "--data", args.data, "--out", args.out,
-                        "--alpha", f"{args.alpha:g}"])
+    command = " ".join(
+        [
+            "tailctl",
+            "baseline",
+            "--data",
+            args.data,
+            "--out",
+            args.out,
+            "--alpha",
+            f"{args.alpha:g}",
+        ]
+    )
     m = fit_dataset(ds, args.alpha, command=command)
     path = m.write(Path(args.out))
-    print(f"wrote {path}: {m.n_samples} samples of {len(ds.train)} training sets, "
-          f"train RMSE {m.train_rmse['kpa']:.2f} kPa")
+    print(
+        f"wrote {path}: {m.n_samples} samples of {len(ds.train)} training sets, "
+        f"train RMSE {m.train_rmse['kpa']:.2f} kPa"
+    )
     return EXIT_OK
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     ev = sub.add_parser(
-        "eval", parents=[common],
+        "eval",
+        parents=[common],
         help="evaluate IK-only / PPC / PPC-IKP / linear baselines (FK-sim; --sim: closed loop)",
         description="Table III of the paper for the shipped (or --models) nets: RMSE Y/Z and "
         "nRMSE (of the 200 mm workspace) on circle, hexagon and square at 60-85 mm/s and "
         "quasi-static polygons, in FK-simulation and, with --sim, closed loop through the "
         "daemon on the digital twin. Writes a Markdown + JSON report and PNG plots.",
     )
-    ev.add_argument("--sim", action="store_true",
-                    help="also run closed loop on the twin (daemon, real drivers, mock buses)")
+    ev.add_argument(
+        "--sim",
+        action="store_true",
+        help="also run closed loop on the twin (daemon, real drivers, mock buses)",
+    )
     ev.add_argument("--json", action="store_true", help="print one JSON object per result line")
     ev.add_argument("--models", metavar="DIR", help="models folder (default: config, shipped)")
     ev.add_argument("--out", metavar="DIR", default="eval-report", help="report folder")
     ev.add_argument("--speeds", default="60,75,85", help="non-static speeds, mm/s")
-    ev.add_argument("--loops", type=int, default=3,
-                    help="loops per shape; the first is a warm-up (default 3)")
+    ev.add_argument(
+        "--loops", type=int, default=3, help="loops per shape; the first is a warm-up (default 3)"
+    )
     ev.set_defaults(func=_eval)
 
     dm = sub.add_parser(
-        "demo", parents=[common],
+        "demo",
+        parents=[common],
         help="the daemon on the twin with the shipped models, shapes streamed over UDP",
         description="Starts the daemon on the digital twin (mock buses, real drivers) with "
         "the shipped models, streams a circle, a hexagon and a square (radius 60 mm) over UDP "
@@ -166,7 +209,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     dm.set_defaults(func=_demo)
 
     bl = sub.add_parser(
-        "baseline", parents=[common],
+        "baseline",
+        parents=[common],
         help="fit the linear baseline (ridge target → pressures) into a models folder",
         description="Fits the static linear inverse map of the evaluation's linear and "
         "linear-ahead modes on the training sets of a data set (`tailctl dataset build`) and "
@@ -178,7 +222,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     bl.set_defaults(func=_baseline)
 
     b = bench_group(sub).add_parser(
-        "ppc", parents=[common], help="per-tick PPC latency: streaming vs 100-sample window",
+        "ppc",
+        parents=[common],
+        help="per-tick PPC latency: streaming vs 100-sample window",
     )
     b.add_argument("--json", action="store_true", help="one JSON object")
     b.add_argument("--models", metavar="DIR", help="models folder (default: config, shipped)")

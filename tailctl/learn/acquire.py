@@ -74,12 +74,14 @@ def record_set_sim(
         "twin_params": dataclasses.asdict(params),
     }
     with SimRig(cfg, params=params, seed=seed) as rig:
-        recorder = Recorder(partial, header=header, chunk_s=cfg.recorder.chunk_s,
-                            rate_hz=cfg.control.rate_hz)
+        recorder = Recorder(
+            partial, header=header, chunk_s=cfg.recorder.chunk_s, rate_hz=cfg.control.rate_hz
+        )
 
         def on_tick(r: TickRecord) -> None:
-            recorder.tick_row(r.t, r.tick, r.kpa, r.setpoints, r.valves, r.target,
-                              int(r.state), r.mocap)
+            recorder.tick_row(
+                r.t, r.tick, r.kpa, r.setpoints, r.valves, r.target, int(r.state), r.mocap
+            )
 
         daemon = Daemon(rig.cfg, rig.hardware, on_tick=on_tick)
         twin = rig.twin
@@ -123,19 +125,25 @@ def record_set_live(
 ) -> Path:
     """Record one set on the configured hardware through a daemon running in this process."""
     final, partial = _partial(out, schedule.set_index)
-    header = {**recording_header(cfg), "source": cfg.hardware.backend,
-              "protocol": schedule.protocol, "set_index": schedule.set_index,
-              "protocol_seed": schedule.seed}
+    header = {
+        **recording_header(cfg),
+        "source": cfg.hardware.backend,
+        "protocol": schedule.protocol,
+        "set_index": schedule.set_index,
+        "protocol_seed": schedule.seed,
+    }
     if mocap_latency_s is not None:
         header["mocap_latency_s"] = mocap_latency_s
-    recorder = Recorder(partial, header=header, chunk_s=cfg.recorder.chunk_s,
-                        rate_hz=cfg.control.rate_hz)
+    recorder = Recorder(
+        partial, header=header, chunk_s=cfg.recorder.chunk_s, rate_hz=cfg.control.rate_hz
+    )
     hardware = open_hardware(cfg)
     try:
         runtime = Runtime(cfg, hardware, recorder=recorder)
         inputs = runtime.daemon.inputs
-        feeder = threading.Thread(target=_feed, name="protocol",
-                                  args=(runtime, schedule, progress), daemon=True)
+        feeder = threading.Thread(
+            target=_feed, name="protocol", args=(runtime, schedule, progress), daemon=True
+        )
 
         async def main() -> int:
             feeder.start()

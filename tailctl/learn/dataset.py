@@ -81,8 +81,15 @@ class Dataset:
             arrays[f"setpoint_{i}"] = s.setpoint
         manifest = {
             "format": "tailctl-dataset/1",
-            "sets": [{"name": s.name, "latency_s": s.latency_s, "xcorr_lag_s": s.xcorr_lag_s,
-                      "ticks": len(s)} for s in self.sets],
+            "sets": [
+                {
+                    "name": s.name,
+                    "latency_s": s.latency_s,
+                    "xcorr_lag_s": s.xcorr_lag_s,
+                    "ticks": len(s),
+                }
+                for s in self.sets
+            ],
             "test": self.test,
             "pressure_names": self.pressure_names,
             "period_s": self.period_s,
@@ -103,14 +110,25 @@ class Dataset:
             with np.load(p) as z:
                 manifest = json.loads(str(z["manifest"]))
                 sets = [
-                    SetData(m["name"], z[f"kpa_{i}"], z[f"tip_{i}"], z[f"setpoint_{i}"],
-                            m["latency_s"], m.get("xcorr_lag_s", float("nan")))
+                    SetData(
+                        m["name"],
+                        z[f"kpa_{i}"],
+                        z[f"tip_{i}"],
+                        z[f"setpoint_{i}"],
+                        m["latency_s"],
+                        m.get("xcorr_lag_s", float("nan")),
+                    )
                     for i, m in enumerate(manifest["sets"])
                 ]
         except (OSError, KeyError, ValueError) as exc:
             raise DatasetError(f"{p}: not a tailctl data set ({exc})") from exc
-        return cls(sets, list(manifest["test"]), list(manifest["pressure_names"]),
-                   float(manifest["period_s"]), manifest.get("source", ""))
+        return cls(
+            sets,
+            list(manifest["test"]),
+            list(manifest["pressure_names"]),
+            float(manifest["period_s"]),
+            manifest.get("source", ""),
+        )
 
 
 def choose_test_sets(n_sets: int, n_test: int) -> list[int]:
@@ -137,10 +155,11 @@ def set_from_recording(
     rec = read_recording(path)
     ticks, mocap = rec.ticks, rec.mocap
     if len(ticks["t"]) < 20 or len(mocap["t"]) < 20:
-        raise DatasetError(f"{path}: recording has {len(ticks['t'])} ticks and "
-                           f"{len(mocap['t'])} mocap samples; too short to use")
-    xcorr, _ = sync.estimate_latency(ticks["t"], ticks["kpa"], mocap["t"], mocap["yz"],
-                                     max_lag_s)
+        raise DatasetError(
+            f"{path}: recording has {len(ticks['t'])} ticks and "
+            f"{len(mocap['t'])} mocap samples; too short to use"
+        )
+    xcorr, _ = sync.estimate_latency(ticks["t"], ticks["kpa"], mocap["t"], mocap["yz"], max_lag_s)
     declared = rec.header.get("mocap_latency_s")
     if isinstance(latency, str):
         if latency not in LATENCY_MODES:
@@ -152,12 +171,12 @@ def set_from_recording(
     else:
         latency_s = float(latency)
     try:
-        grid = sync.resample(ticks["t"], ticks["kpa"], ticks["setpoint"], mocap["t"],
-                             mocap["yz"], latency_s)
+        grid = sync.resample(
+            ticks["t"], ticks["kpa"], ticks["setpoint"], mocap["t"], mocap["yz"], latency_s
+        )
     except ValueError as exc:
         raise DatasetError(f"{path}: {exc}") from exc
-    return SetData(Path(path).name, grid["kpa"], grid["tip"], grid["setpoint"], latency_s,
-                   xcorr)
+    return SetData(Path(path).name, grid["kpa"], grid["tip"], grid["setpoint"], latency_s, xcorr)
 
 
 def from_recordings(
@@ -178,8 +197,9 @@ def _csv_columns(path: Path, names: Sequence[str]) -> np.ndarray:
             missing = [n for n in names if n not in header]
             if missing:
                 raise DatasetError(f"{path}: no column(s) {missing}; columns are {header}")
-            rows = [[float(r[n]) if r[n] not in ("", None) else np.nan for n in names]
-                    for r in reader]
+            rows = [
+                [float(r[n]) if r[n] not in ("", None) else np.nan for n in names] for r in reader
+            ]
     except (OSError, ValueError) as exc:
         raise DatasetError(f"{path}: {exc}") from exc
     if len(rows) < 20:
@@ -227,10 +247,10 @@ def from_csv(
     n_test: int = 3,
     time_scale: float = 1.0,
 ) -> Dataset:
-    sets = [set_from_csv(p, time_col, pressure_cols, tip_cols, time_scale=time_scale)
-            for p in paths]
-    return Dataset(sets, choose_test_sets(len(sets), n_test), list(pressure_cols),
-                   source="csv")
+    sets = [
+        set_from_csv(p, time_col, pressure_cols, tip_cols, time_scale=time_scale) for p in paths
+    ]
+    return Dataset(sets, choose_test_sets(len(sets), n_test), list(pressure_cols), source="csv")
 
 
 def pairs(name: str, s: SetData, lookahead: int = IKP_LOOKAHEAD) -> tuple[np.ndarray, np.ndarray]:

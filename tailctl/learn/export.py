@@ -64,8 +64,14 @@ def _export(net: SeqNet, path: Path, steps: int | None) -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         torch.onnx.export(
-            _Graph(net).eval(), sample, str(path), input_names=ins, output_names=outs,
-            dynamic_axes=axes, opset_version=OPSET, dynamo=False,
+            _Graph(net).eval(),
+            sample,
+            str(path),
+            input_names=ins,
+            output_names=outs,
+            dynamic_axes=axes,
+            opset_version=OPSET,
+            dynamo=False,
         )
 
 
@@ -136,13 +142,23 @@ def export(
     meta = md.ModelMetadata(
         name=name,
         role=ROLES[name],
-        architecture={"cell": net.spec.cell, "hidden": net.spec.hidden, "fc1": net.spec.fc1,
-                      "dropout": net.spec.dropout, "layers": 1},
+        architecture={
+            "cell": net.spec.cell,
+            "hidden": net.spec.hidden,
+            "fc1": net.spec.fc1,
+            "dropout": net.spec.dropout,
+            "layers": 1,
+        },
         inputs=inputs or std_in,
         outputs=outputs or std_out,
-        onnx={"stream": stream.name, "sequence": sequence.name, "opset": OPSET,
-              "stream_inputs": ins, "stream_outputs": outs,
-              "sha256": {p.name: md.sha256_file(p) for p in (stream, sequence)}},
+        onnx={
+            "stream": stream.name,
+            "sequence": sequence.name,
+            "opset": OPSET,
+            "stream_inputs": ins,
+            "stream_outputs": outs,
+            "sha256": {p.name: md.sha256_file(p) for p in (stream, sequence)},
+        },
         state={"initial": "zeros", "shape": [1, 1, net.spec.hidden]},
         normalisation={
             "in_graph": True,

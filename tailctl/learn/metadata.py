@@ -180,8 +180,12 @@ class ModelMetadata:
         if self.cell not in ("lstm", "gru"):
             raise MetadataError(f"{where}: architecture.cell {self.cell!r} not lstm|gru")
         n_in, n_out = len(self.inputs), len(self.outputs)
-        for key, n in (("input_mean", n_in), ("input_std", n_in),
-                       ("output_mean", n_out), ("output_std", n_out)):
+        for key, n in (
+            ("input_mean", n_in),
+            ("input_std", n_in),
+            ("output_mean", n_out),
+            ("output_std", n_out),
+        ):
             values = self.normalisation.get(key)
             if not isinstance(values, list) or len(values) != n:
                 raise MetadataError(f"{where}: normalisation.{key} must list {n} numbers")

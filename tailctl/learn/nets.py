@@ -61,8 +61,7 @@ class SeqNet(nn.Module):
         self.fc1 = nn.Linear(spec.hidden, spec.fc1)
         self.drop = nn.Dropout(spec.dropout)
         self.fc2 = nn.Linear(spec.fc1, n_out)
-        for name, v in (("x_mean", x_mean), ("x_std", x_std), ("y_mean", y_mean),
-                        ("y_std", y_std)):
+        for name, v in (("x_mean", x_mean), ("x_std", x_std), ("y_mean", y_mean), ("y_std", y_std)):
             self.register_buffer(name, torch.as_tensor(np.asarray(v), dtype=torch.float32))
 
     @property
@@ -95,9 +94,7 @@ class SeqNet(nn.Module):
     def normalise_y(self, y: Tensor) -> Tensor:
         return (y - self.y_mean) / self.y_std
 
-    def forward(
-        self, x: Tensor, state: tuple[Tensor, ...]
-    ) -> tuple[Tensor, tuple[Tensor, ...]]:
+    def forward(self, x: Tensor, state: tuple[Tensor, ...]) -> tuple[Tensor, tuple[Tensor, ...]]:
         yn, new_state = self.forward_normalised(self.normalise_x(x), state)
         return yn * self.y_std + self.y_mean, new_state
 

@@ -69,8 +69,13 @@ def one_trajectory(
 ) -> np.ndarray:
     """One target trajectory of a family, inside the workspace disc."""
     if family == "random":
-        curve = tr.random_curve(rng, ticks * tr.TICK_S, ws.radius_mm, speed_mm_s=speed,
-                                wiggle_mm=rng.uniform(30.0, 80.0))
+        curve = tr.random_curve(
+            rng,
+            ticks * tr.TICK_S,
+            ws.radius_mm,
+            speed_mm_s=speed,
+            wiggle_mm=rng.uniform(30.0, 80.0),
+        )
         return curve + np.asarray(ws.centre)
     radius = rng.uniform(0.25, 0.9) * ws.radius_mm
     room = ws.radius_mm - radius
@@ -83,8 +88,9 @@ def one_trajectory(
         rotation = rng.uniform(0, 360)
         if speed <= SLOW_SPEED[1]:
             # Quasi-static as in the paper §IV.C: three points per edge, 1 s at each.
-            path = tr.quasi_static_polygon(sides, radius, speed, dwell_s=1.0, centre=centre,
-                                           rotation_deg=rotation)
+            path = tr.quasi_static_polygon(
+                sides, radius, speed, dwell_s=1.0, centre=centre, rotation_deg=rotation
+            )
         else:
             path = tr.polygon(sides, radius, speed, centre=centre, rotation_deg=rotation)
     if rng.random() < 0.5:
@@ -192,8 +198,15 @@ def delta_p_targets(
         l0.append(start.numpy())
         l1.append(end.numpy())
         eps.append(ran)
-        log(f"dP batch {b // batch + 1}/{math.ceil(n / batch)}: loss {float(start.mean()):.4f}"
-            f" -> {float(end.mean()):.4f} in {ran} epochs ({time.monotonic() - t0:.0f} s)")
-    return DeltaP(np.concatenate(dps).astype(np.float64), np.concatenate(pmds).astype(np.float64),
-                  np.concatenate(errs).astype(np.float64), np.concatenate(l0),
-                  np.concatenate(l1), eps)
+        log(
+            f"dP batch {b // batch + 1}/{math.ceil(n / batch)}: loss {float(start.mean()):.4f}"
+            f" -> {float(end.mean()):.4f} in {ran} epochs ({time.monotonic() - t0:.0f} s)"
+        )
+    return DeltaP(
+        np.concatenate(dps).astype(np.float64),
+        np.concatenate(pmds).astype(np.float64),
+        np.concatenate(errs).astype(np.float64),
+        np.concatenate(l0),
+        np.concatenate(l1),
+        eps,
+    )

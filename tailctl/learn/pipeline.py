@@ -56,8 +56,16 @@ def _pooled_rmse(net: SeqNet, pairs: Sequence[tuple[np.ndarray, np.ndarray]]) ->
 
 def save_checkpoint(path: Path, net: SeqNet, info: dict[str, Any]) -> None:
     tmp = path.with_name(path.name + ".tmp")
-    torch.save({"spec": dataclasses.asdict(net.spec), "state_dict": net.state_dict(),
-                "n_in": net.n_in, "n_out": net.n_out, **info}, tmp)
+    torch.save(
+        {
+            "spec": dataclasses.asdict(net.spec),
+            "state_dict": net.state_dict(),
+            "n_in": net.n_in,
+            "n_out": net.n_out,
+            **info,
+        },
+        tmp,
+    )
     tmp.replace(path)
 
 
@@ -74,8 +82,12 @@ def load_checkpoint(path: Path) -> tuple[SeqNet, dict[str, Any]]:
 
 
 def data_info(ds: dsmod.Dataset) -> dict[str, Any]:
-    return {"fingerprint": ds.fingerprint(), "train_sets": [ds.sets[i].name for i in ds.train],
-            "test_sets": [ds.sets[i].name for i in ds.test], "source": ds.source}
+    return {
+        "fingerprint": ds.fingerprint(),
+        "train_sets": [ds.sets[i].name for i in ds.train],
+        "test_sets": [ds.sets[i].name for i in ds.test],
+        "source": ds.source,
+    }
 
 
 def train_recorded(
@@ -93,8 +105,12 @@ def train_recorded(
     parts = [dsmod.split_validation(x, y, VAL_FRACTION) for x, y in train_pairs]
     fit_pairs, val_pairs = [p[0] for p in parts], [p[1] for p in parts]
     torch.manual_seed(cfg.seed)
-    net = build(name, np.concatenate([x for x, _ in fit_pairs]),
-                np.concatenate([y for _, y in fit_pairs]), spec or TABLE_I[name])
+    net = build(
+        name,
+        np.concatenate([x for x, _ in fit_pairs]),
+        np.concatenate([y for _, y in fit_pairs]),
+        spec or TABLE_I[name],
+    )
     hist = fit(net, fit_pairs, val_pairs, cfg, log, label=name)
     info = {
         "name": name,
@@ -125,12 +141,15 @@ def train_pcomp(
     tips = np.concatenate([ds.sets[i].tip for i in ds.train])
     ws = pcomp.Workspace.from_tips(tips)
     trajs = pcomp.make_trajectories(pcfg.trajectories, pcfg.ticks, ws, seed=cfg.seed)
-    log(f"pcomp: {pcfg.trajectories} trajectories x {pcfg.ticks} ticks = {trajs.sequences} "
+    log(
+        f"pcomp: {pcfg.trajectories} trajectories x {pcfg.ticks} ticks = {trajs.sequences} "
         f"sequences of {pcomp.SEQUENCE_TICKS}; workspace centre {ws.centre}, "
-        f"r {ws.radius_mm:.0f} mm")
+        f"r {ws.radius_mm:.0f} mm"
+    )
     t0 = time.monotonic()
-    dp = pcomp.delta_p_targets(fk, ik, trajs, pcfg.p_limits, pcfg.batch, log,
-                               lr=pcfg.dp_lr, epochs=pcfg.dp_epochs)
+    dp = pcomp.delta_p_targets(
+        fk, ik, trajs, pcfg.p_limits, pcfg.batch, log, lr=pcfg.dp_lr, epochs=pcfg.dp_epochs
+    )
     dp_seconds = time.monotonic() - t0
     n = len(trajs.targets)
     n_test = max(1, round(n * pcfg.test_fraction))
@@ -143,29 +162,43 @@ def train_pcomp(
 
     fit_pairs = seqs(fit_i)
     torch.manual_seed(cfg.seed)
-    net = build("pcomp", dp.error[fit_i].reshape(-1, 2), dp.dp[fit_i].reshape(-1, 10),
-                spec or TABLE_I["pcomp"])
+    net = build(
+        "pcomp",
+        dp.error[fit_i].reshape(-1, 2),
+        dp.dp[fit_i].reshape(-1, 10),
+        spec or TABLE_I["pcomp"],
+    )
     hist = fit(net, fit_pairs, seqs(val_i), cfg, log, label="pcomp")
     fam_stats = {
-        fam: {"loss_start": float(dp.loss_start[trajs.family == k].mean()),
-              "loss_end": float(dp.loss_end[trajs.family == k].mean())}
+        fam: {
+            "loss_start": float(dp.loss_start[trajs.family == k].mean()),
+            "loss_end": float(dp.loss_end[trajs.family == k].mean()),
+        }
         for k, fam in enumerate(pcomp.FAMILIES)
     }
     info = {
         "name": "pcomp",
         "train_rmse": rmse_dict("pcomp", _pooled_rmse(net, fit_pairs)),
         "test_rmse_sets": [rmse_dict("pcomp", _pooled_rmse(net, seqs(test_i)))],
-        "data": {**data_info(ds), "trajectories": n, "ticks": pcfg.ticks,
-                 "sequences": trajs.sequences, "dp_seconds": dp_seconds,
-                 "dp_epochs": dp.epochs, "families": fam_stats,
-                 "fk_sim": fk_sim_gain(fk, ik, net, trajs.targets[test_i])},
+        "data": {
+            **data_info(ds),
+            "trajectories": n,
+            "ticks": pcfg.ticks,
+            "sequences": trajs.sequences,
+            "dp_seconds": dp_seconds,
+            "dp_epochs": dp.epochs,
+            "families": fam_stats,
+            "fk_sim": fk_sim_gain(fk, ik, net, trajs.targets[test_i]),
+        },
         "command": command,
         "x_check": dp.error[test_i[0]][:200],
         "history": dataclasses.asdict(hist),
     }
     save_checkpoint(run / "pcomp.pt", net, info)
-    log(f"pcomp: train {info['train_rmse']}  test {info['test_rmse_sets']}  "
-        f"FK-sim {info['data']['fk_sim']}")
+    log(
+        f"pcomp: train {info['train_rmse']}  test {info['test_rmse_sets']}  "
+        f"FK-sim {info['data']['fk_sim']}"
+    )
     return info
 
 
@@ -186,10 +219,20 @@ def export_run(run: Path, out: Path, names: Sequence[str], log: Log = print) -> 
     written = []
     for name in names:
         net, ck = load_checkpoint(run / f"{name}.pt")
-        meta = exmod.export(net, name, out, ck["x_check"], ck["data"], ck["train_rmse"],
-                            ck["test_rmse_sets"], ck["command"])
+        meta = exmod.export(
+            net,
+            name,
+            out,
+            ck["x_check"],
+            ck["data"],
+            ck["train_rmse"],
+            ck["test_rmse_sets"],
+            ck["command"],
+        )
         keys = rmse_keys(name)
-        log(f"exported {name}: {out / meta.onnx['stream']} (+ .seq.onnx, .json); test "
-            + ", ".join(f"{k} {meta.test_rmse[k]:.2f}" for k in keys))
+        log(
+            f"exported {name}: {out / meta.onnx['stream']} (+ .seq.onnx, .json); test "
+            + ", ".join(f"{k} {meta.test_rmse[k]:.2f}" for k in keys)
+        )
         written.append(out / f"{name}.json")
     return written

@@ -128,8 +128,9 @@ def chirp_schedule(
         arg = direction[seg] * phase[:, None] + offset[seg] - angles[None, :]
         cols.append(AMBIENT_KPA + amplitude[seg] * np.cos(arg))
     sp = np.clip(np.concatenate(cols, axis=1), DEFLATE_KPA[0], INFLATE_KPA[1])
-    return Schedule("chirp", set_index, seed, sp, np.zeros(n, dtype=np.int64),
-                    np.full(1, -1, dtype=np.int64))
+    return Schedule(
+        "chirp", set_index, seed, sp, np.zeros(n, dtype=np.int64), np.full(1, -1, dtype=np.int64)
+    )
 
 
 def steps_schedule(

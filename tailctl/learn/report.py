@@ -24,16 +24,20 @@ def _row(info: dict[str, Any], key: str) -> list[float]:
 
 
 def table_ii(infos: dict[str, dict[str, Any]]) -> dict[str, list[float]]:
-    rows = {"fk_y_mm": _row(infos["fk"], "y_mm"), "fk_z_mm": _row(infos["fk"], "z_mm"),
-            "ik_kpa": _row(infos["ik"], "kpa")}
+    rows = {
+        "fk_y_mm": _row(infos["fk"], "y_mm"),
+        "fk_z_mm": _row(infos["fk"], "z_mm"),
+        "ik_kpa": _row(infos["ik"], "kpa"),
+    }
     for extra in ("ikp", "ik_gru"):
         if extra in infos:
             rows[f"{extra}_kpa"] = _row(infos[extra], "kpa")
     return rows
 
 
-def build(infos: dict[str, dict[str, Any]], seconds: dict[str, float],
-          command: str) -> dict[str, Any]:
+def build(
+    infos: dict[str, dict[str, Any]], seconds: dict[str, float], command: str
+) -> dict[str, Any]:
     rows = table_ii(infos)
     n_test = len(rows["fk_y_mm"]) - 1
 
@@ -47,13 +51,21 @@ def build(infos: dict[str, dict[str, Any]], seconds: dict[str, float],
         "columns": ["train", *[f"test{i + 1}" for i in range(n_test)]],
         "test_mean": {k: test_mean(k) for k in rows},
         "paper_table_ii": PAPER_TABLE_II,
-        "goals": {"fk_test_mm_max": GOALS["fk_mm"], "ik_test_kpa_max": GOALS["ik_kpa"],
-                  "fk_met": fk_test <= GOALS["fk_mm"],
-                  "ik_met": test_mean("ik_kpa") <= GOALS["ik_kpa"]},
-        "pcomp": {"test_rmse_kpa": infos["pcomp"]["test_rmse_sets"][0]["kpa"],
-                  **{k: infos["pcomp"]["data"][k] for k in
-                     ("trajectories", "sequences", "dp_seconds", "families", "fk_sim")}}
-        if "pcomp" in infos else None,
+        "goals": {
+            "fk_test_mm_max": GOALS["fk_mm"],
+            "ik_test_kpa_max": GOALS["ik_kpa"],
+            "fk_met": fk_test <= GOALS["fk_mm"],
+            "ik_met": test_mean("ik_kpa") <= GOALS["ik_kpa"],
+        },
+        "pcomp": {
+            "test_rmse_kpa": infos["pcomp"]["test_rmse_sets"][0]["kpa"],
+            **{
+                k: infos["pcomp"]["data"][k]
+                for k in ("trajectories", "sequences", "dp_seconds", "families", "fk_sim")
+            },
+        }
+        if "pcomp" in infos
+        else None,
         "seconds": seconds,
         "total_seconds": sum(seconds.values()),
         "epochs": {n: i["history"]["epochs"] for n, i in infos.items()},
@@ -62,35 +74,57 @@ def build(infos: dict[str, dict[str, Any]], seconds: dict[str, float],
 
 def markdown(rep: dict[str, Any]) -> str:
     cols = rep["columns"]
-    labels = {"fk_y_mm": ("FK", "Y (mm)"), "fk_z_mm": ("", "Z (mm)"),
-              "ik_kpa": ("IK", "P (kPa)"), "ikp_kpa": ("IKP", "P (kPa)"),
-              "ik_gru_kpa": ("IK-GRU", "P (kPa)")}
-    lines = ["# Training report", "", f"Command: `{rep['command']}`", "",
-             "## Table II (our data; streaming evaluation over whole sets)", "",
-             "| Network | | " + " | ".join(c.capitalize() for c in cols) + " | Test mean |",
-             "|---|---|" + "---|" * (len(cols) + 1)]
+    labels = {
+        "fk_y_mm": ("FK", "Y (mm)"),
+        "fk_z_mm": ("", "Z (mm)"),
+        "ik_kpa": ("IK", "P (kPa)"),
+        "ikp_kpa": ("IKP", "P (kPa)"),
+        "ik_gru_kpa": ("IK-GRU", "P (kPa)"),
+    }
+    lines = [
+        "# Training report",
+        "",
+        f"Command: `{rep['command']}`",
+        "",
+        "## Table II (our data; streaming evaluation over whole sets)",
+        "",
+        "| Network | | " + " | ".join(c.capitalize() for c in cols) + " | Test mean |",
+        "|---|---|" + "---|" * (len(cols) + 1),
+    ]
     for key, values in rep["table_ii"].items():
         net, unit = labels[key]
         cells = " | ".join(f"{v:.2f}" for v in values)
         lines.append(f"| {net} | {unit} | {cells} | {rep['test_mean'][key]:.2f} |")
     paper = rep["paper_table_ii"]
-    lines += ["", "Paper's Table II for comparison (train, test1–3): "
-              f"FK Y {paper['fk_y_mm']}, FK Z {paper['fk_z_mm']}, IK {paper['ik_kpa']}.", "",
-              f"Goals: FK test ≤ {rep['goals']['fk_test_mm_max']} mm: "
-              f"{'met' if rep['goals']['fk_met'] else 'NOT met'}; IK test ≤ "
-              f"{rep['goals']['ik_test_kpa_max']} kPa: "
-              f"{'met' if rep['goals']['ik_met'] else 'NOT met'}.", ""]
+    lines += [
+        "",
+        "Paper's Table II for comparison (train, test1–3): "
+        f"FK Y {paper['fk_y_mm']}, FK Z {paper['fk_z_mm']}, IK {paper['ik_kpa']}.",
+        "",
+        f"Goals: FK test ≤ {rep['goals']['fk_test_mm_max']} mm: "
+        f"{'met' if rep['goals']['fk_met'] else 'NOT met'}; IK test ≤ "
+        f"{rep['goals']['ik_test_kpa_max']} kPa: "
+        f"{'met' if rep['goals']['ik_met'] else 'NOT met'}.",
+        "",
+    ]
     if rep["pcomp"]:
         pc = rep["pcomp"]
-        lines += ["## P-comp", "",
-                  f"{pc['trajectories']} trajectories ({pc['sequences']} sequences), ΔP "
-                  f"optimisation {pc['dp_seconds']:.0f} s; P-comp test RMSE "
-                  f"{pc['test_rmse_kpa']:.2f} kPa.",
-                  f"FK-simulated tracking on held-out trajectories: IK-only "
-                  f"{pc['fk_sim']['ik_only_mm']:.2f} mm, PPC {pc['fk_sim']['ppc_mm']:.2f} mm.",
-                  "", "| Family | ΔP loss start | ΔP loss end |", "|---|---|---|"]
-        lines += [f"| {f} | {v['loss_start']:.4f} | {v['loss_end']:.4f} |"
-                  for f, v in pc["families"].items()]
+        lines += [
+            "## P-comp",
+            "",
+            f"{pc['trajectories']} trajectories ({pc['sequences']} sequences), ΔP "
+            f"optimisation {pc['dp_seconds']:.0f} s; P-comp test RMSE "
+            f"{pc['test_rmse_kpa']:.2f} kPa.",
+            f"FK-simulated tracking on held-out trajectories: IK-only "
+            f"{pc['fk_sim']['ik_only_mm']:.2f} mm, PPC {pc['fk_sim']['ppc_mm']:.2f} mm.",
+            "",
+            "| Family | ΔP loss start | ΔP loss end |",
+            "|---|---|---|",
+        ]
+        lines += [
+            f"| {f} | {v['loss_start']:.4f} | {v['loss_end']:.4f} |"
+            for f, v in pc["families"].items()
+        ]
         lines.append("")
     lines += ["## Cost", "", "| Net | Epochs | Seconds |", "|---|---|---|"]
     lines += [f"| {n} | {rep['epochs'].get(n, '')} | {s:.0f} |" for n, s in rep["seconds"].items()]

@@ -65,8 +65,10 @@ def _streams(seqs: Sequence[Pair], length: int, rng: np.random.Generator) -> Pai
         xs.append(x[start : start + k * length].reshape(k, length, -1))
         ys.append(y[start : start + k * length].reshape(k, length, -1))
     common = min(a.shape[1] for a in xs)
-    return (np.concatenate([a[:, :common] for a in xs]),
-            np.concatenate([a[:, :common] for a in ys]))
+    return (
+        np.concatenate([a[:, :common] for a in xs]),
+        np.concatenate([a[:, :common] for a in ys]),
+    )
 
 
 def _tensor(a: np.ndarray) -> torch.Tensor:
@@ -138,8 +140,10 @@ def fit(
             hist.best_val, hist.best_epoch = val_mse, epoch
             best_state = {k: v.clone() for k, v in net.state_dict().items()}
             mark = " *"
-        log(f"{label} epoch {epoch:3d}  train {hist.train[-1]:.4f}  val {val_mse:.4f}  "
-            f"lr {opt.param_groups[0]['lr']:.4g}  {elapsed:5.1f} s{mark}")
+        log(
+            f"{label} epoch {epoch:3d}  train {hist.train[-1]:.4f}  val {val_mse:.4f}  "
+            f"lr {opt.param_groups[0]['lr']:.4g}  {elapsed:5.1f} s{mark}"
+        )
         if epoch - hist.best_epoch >= cfg.patience:
             hist.stopped = f"early stop: no better validation for {cfg.patience} epochs"
             break
@@ -151,6 +155,8 @@ def fit(
     net.load_state_dict(best_state)
     net.eval()
     hist.seconds = time.monotonic() - t_start
-    log(f"{label} done: best val {hist.best_val:.4f} at epoch {hist.best_epoch} "
-        f"({hist.stopped}, {hist.seconds:.1f} s)")
+    log(
+        f"{label} done: best val {hist.best_val:.4f} at epoch {hist.best_epoch} "
+        f"({hist.stopped}, {hist.seconds:.1f} s)"
+    )
     return hist

@@ -103,19 +103,29 @@ def _part(net: LoadedNet, tag: str, x: str, lean: bool) -> _Part:
         outs = [f"{tag}_{n}" for n in net.state_outputs]
         nodes, inits = lean_nodes(folded, tag, x, ins, outs)
         f32, shape = onnx.TensorProto.FLOAT, list(net.state_shape)
-        return _Part(nodes, inits, [],
-                     [helper.make_tensor_value_info(n, f32, shape) for n in ins],
-                     [helper.make_tensor_value_info(n, f32, shape) for n in outs])
+        return _Part(
+            nodes,
+            inits,
+            [],
+            [helper.make_tensor_value_info(n, f32, shape) for n in ins],
+            [helper.make_tensor_value_info(n, f32, shape) for n in outs],
+        )
     g = compose.add_prefix(net.proto, f"{tag}_").graph
     return _Part(
-        [helper.make_node("Identity", [x], [f"{tag}_x"]), *g.node], list(g.initializer),
-        list(g.value_info), [i for i in g.input if i.name != f"{tag}_x"],
+        [helper.make_node("Identity", [x], [f"{tag}_x"]), *g.node],
+        list(g.initializer),
+        list(g.value_info),
+        [i for i in g.input if i.name != f"{tag}_x"],
         [o for o in g.output if o.name != f"{tag}_y"],
     )
 
 
 def fuse_graph(
-    ik: LoadedNet, fk: LoadedNet | None, pcomp: LoadedNet | None, lo: float, hi: float,
+    ik: LoadedNet,
+    fk: LoadedNet | None,
+    pcomp: LoadedNet | None,
+    lo: float,
+    hi: float,
     lean: bool = True,
 ) -> onnx.ModelProto:
     """One graph: inputs target, ik_target, <net>_h0…; outputs p_cp, p_md[, t_md], states.
@@ -152,8 +162,9 @@ def fuse_graph(
         value_info += part.value_info
         inputs += part.state_inputs
         outputs += part.state_outputs
-    graph = helper.make_graph(nodes, "ppc_fused", inputs, outputs, initializers,
-                              value_info=value_info)
+    graph = helper.make_graph(
+        nodes, "ppc_fused", inputs, outputs, initializers, value_info=value_info
+    )
     nets = [ik, fk, pcomp] if full else [ik]
     model = helper.make_model(graph, opset_imports=_opset(nets))  # type: ignore[arg-type]
     model.ir_version = max(n.proto.ir_version for n in nets if n is not None)
@@ -180,7 +191,12 @@ class FusedChain:
     """
 
     def __init__(
-        self, ik: LoadedNet, fk: LoadedNet | None, pcomp: LoadedNet | None, lo: float, hi: float,
+        self,
+        ik: LoadedNet,
+        fk: LoadedNet | None,
+        pcomp: LoadedNet | None,
+        lo: float,
+        hi: float,
         lean: bool = True,
     ) -> None:
         states: dict[str, str] = {}
@@ -194,8 +210,10 @@ class FusedChain:
         self._full = fk is not None
         outs = ["p_cp", "p_md", "t_md"] if self._full else ["p_cp", "p_md"]
         # Written in place each tick: no allocation on the tick path.
-        self._inputs = {"target": np.zeros((1, 1, 2), np.float32),
-                        "ik_target": np.zeros((1, 1, 2), np.float32)}
+        self._inputs = {
+            "target": np.zeros((1, 1, 2), np.float32),
+            "ik_target": np.zeros((1, 1, 2), np.float32),
+        }
 
         def build(lean_graph: bool) -> tuple[onnx.ModelProto, StreamingSession]:
             proto = fuse_graph(ik, fk, pcomp, lo, hi, lean=lean_graph)

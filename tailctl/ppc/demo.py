@@ -51,15 +51,23 @@ def _free_port() -> int:
 def demo_config(cfg: Config, port: int | None) -> Config:
     """Mock buses, loopback only, no telemetry list (the client subscribes), quiet logs."""
     cfg = with_backend(cfg, "mock")
-    net = dataclasses.replace(cfg.net, bind="127.0.0.1", port=port or _free_port(),
-                              allow=("127.0.0.1",), telemetry=())
-    return dataclasses.replace(cfg, net=net, logging=dataclasses.replace(cfg.logging,
-                                                                         level="warning"))
+    net = dataclasses.replace(
+        cfg.net, bind="127.0.0.1", port=port or _free_port(), allow=("127.0.0.1",), telemetry=()
+    )
+    return dataclasses.replace(
+        cfg, net=net, logging=dataclasses.replace(cfg.logging, level="warning")
+    )
 
 
-def _stream_shapes(cfg: Config, plans: list[evaluate.Plan], marks: list[tuple[int, int]],
-                   count: Callable[[], int], frames: list[int], stop: Callable[[str], None],
-                   errors: list[BaseException]) -> None:
+def _stream_shapes(
+    cfg: Config,
+    plans: list[evaluate.Plan],
+    marks: list[tuple[int, int]],
+    count: Callable[[], int],
+    frames: list[int],
+    stop: Callable[[str], None],
+    errors: list[BaseException],
+) -> None:
     """Client thread: RESUME, then every plan at the tick rate, one chunk per tick."""
     from tailctl.commands.pacing import paced
     from tailctl.net.client import TailClient
@@ -91,9 +99,15 @@ def _stream_shapes(cfg: Config, plans: list[evaluate.Plan], marks: list[tuple[in
         stop("demo finished")
 
 
-def run(cfg: Config, models_dir: Path, mode: str = "ppc", speed_mm_s: float = 75.0,
-        loops: int = 2, port: int | None = None,
-        shapes: tuple[str, ...] = SHAPES) -> list[ShapeResult]:
+def run(
+    cfg: Config,
+    models_dir: Path,
+    mode: str = "ppc",
+    speed_mm_s: float = 75.0,
+    loops: int = 2,
+    port: int | None = None,
+    shapes: tuple[str, ...] = SHAPES,
+) -> list[ShapeResult]:
     """Run the daemon on the twin, stream the shapes over UDP, score each one."""
     from tailctl.control.safety import State
     from tailctl.daemon import Runtime, TickRecord
@@ -102,8 +116,9 @@ def run(cfg: Config, models_dir: Path, mode: str = "ppc", speed_mm_s: float = 75
 
     cfg = demo_config(cfg, port)
     logs.configure(cfg.logging.level, "console")
-    pipeline = open_pipeline(models_dir, mode, cfg.limits.min_kpa, cfg.limits.max_kpa,
-                             ahead_ticks=cfg.ppc.ahead_ticks)
+    pipeline = open_pipeline(
+        models_dir, mode, cfg.limits.min_kpa, cfg.limits.max_kpa, ahead_ticks=cfg.ppc.ahead_ticks
+    )
     cases = [evaluate.Case(shape, speed_mm_s, loops) for shape in shapes]
     plans = [evaluate.plan(c) for c in cases]
     samples: list[Sample] = []
@@ -125,9 +140,17 @@ def run(cfg: Config, models_dir: Path, mode: str = "ppc", speed_mm_s: float = 75
 
         runtime.daemon.on_tick = on_tick
         client = threading.Thread(
-            target=_stream_shapes, name="demo-client",
-            args=(rig.cfg, plans, marks, lambda: len(samples), frames,
-                  runtime.daemon.inputs.request_stop, errors),
+            target=_stream_shapes,
+            name="demo-client",
+            args=(
+                rig.cfg,
+                plans,
+                marks,
+                lambda: len(samples),
+                frames,
+                runtime.daemon.inputs.request_stop,
+                errors,
+            ),
             daemon=True,
         )
         rig.twin.step(rig.twin.dt)  # compile the twin's kernels before the clock starts
@@ -142,12 +165,15 @@ def run(cfg: Config, models_dir: Path, mode: str = "ppc", speed_mm_s: float = 75
         raise RuntimeError(f"demo client failed: {errors[0]}") from errors[0]
     if code != 0:
         raise RuntimeError(f"the daemon stopped with exit code {code}: {runtime.exit_reason}")
-    return [_score(case, p, samples[a:b], frames[0] // len(cases), mode)
-            for case, p, (a, b) in zip(cases, plans, marks, strict=True)]
+    return [
+        _score(case, p, samples[a:b], frames[0] // len(cases), mode)
+        for case, p, (a, b) in zip(cases, plans, marks, strict=True)
+    ]
 
 
-def _score(case: evaluate.Case, p: evaluate.Plan, got: list[Sample], frames: int,
-           mode: str) -> ShapeResult:
+def _score(
+    case: evaluate.Case, p: evaluate.Plan, got: list[Sample], frames: int, mode: str
+) -> ShapeResult:
     """The scored part: the last loops of the shape, from the daemon's own targets."""
     n = p.scored.stop - p.scored.start
     part = got[-n:] if len(got) >= n else got
@@ -159,13 +185,16 @@ def _score(case: evaluate.Case, p: evaluate.Plan, got: list[Sample], frames: int
 
 
 def table(results: list[ShapeResult]) -> str:
-    lines = ["| shape | mm/s | mode | RMSE Y mm | RMSE Z mm | nRMSE % | FK estimate vs tip mm |",
-             "|---|---:|---|---:|---:|---:|---|"]
+    lines = [
+        "| shape | mm/s | mode | RMSE Y mm | RMSE Z mm | nRMSE % | FK estimate vs tip mm |",
+        "|---|---:|---|---:|---:|---:|---|",
+    ]
     for r in results:
         row = r.run.row()
         ey, ez = r.estimate_rmse_mm
-        lines.append(f"| {row['shape']} | {row['speed_mm_s']:g} | {row['mode']} | "
-                     f"{row['rmse_y_mm']:.2f} | {row['rmse_z_mm']:.2f} | {row['nrmse_pct']:.2f} |"
-                     f" ({ey:.1f}, {ez:.1f}) |")
+        lines.append(
+            f"| {row['shape']} | {row['speed_mm_s']:g} | {row['mode']} | "
+            f"{row['rmse_y_mm']:.2f} | {row['rmse_z_mm']:.2f} | {row['nrmse_pct']:.2f} |"
+            f" ({ey:.1f}, {ez:.1f}) |"
+        )
     return "\n".join(lines)
-

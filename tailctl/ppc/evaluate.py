@@ -62,10 +62,14 @@ class Run:
     def row(self) -> dict[str, object]:
         ry, rz = scoring.rmse_yz(self.target, self.achieved)
         return {
-            "where": self.where, "shape": self.case.shape,
-            "speed_mm_s": round(self.case.speed_mm_s, 2), "mode": self.mode,
-            "rmse_y_mm": round(ry, 3), "rmse_z_mm": round(rz, 3),
-            "nrmse_pct": round(scoring.nrmse_pct(ry, rz), 3), "ik": self.ik,
+            "where": self.where,
+            "shape": self.case.shape,
+            "speed_mm_s": round(self.case.speed_mm_s, 2),
+            "mode": self.mode,
+            "rmse_y_mm": round(ry, 3),
+            "rmse_z_mm": round(rz, 3),
+            "nrmse_pct": round(scoring.nrmse_pct(ry, rz), 3),
+            "ik": self.ik,
         }
 
 
@@ -101,8 +105,9 @@ def plan(case: Case) -> Plan:
 
 
 def _pipeline(models: Models, mode: str, ik: str, cfg: Config) -> Pipeline:
-    return Pipeline(models, mode, cfg.limits.min_kpa, cfg.limits.max_kpa, ik=ik,
-                    ahead_ticks=cfg.ppc.ahead_ticks)
+    return Pipeline(
+        models, mode, cfg.limits.min_kpa, cfg.limits.max_kpa, ik=ik, ahead_ticks=cfg.ppc.ahead_ticks
+    )
 
 
 def _ahead(targets: np.ndarray, i: int, k: int) -> np.ndarray:
@@ -112,13 +117,14 @@ def _ahead(targets: np.ndarray, i: int, k: int) -> np.ndarray:
 # ------------------------------------------------------------------------------ FK-sim
 
 
-def fk_sim(models: Models, case: Case, mode: str, ik: str = "ik",
-           ppc: Config | None = None) -> Run:
+def fk_sim(models: Models, case: Case, mode: str, ik: str = "ik", ppc: Config | None = None) -> Run:
     """The mode's set-points, tick by tick, through a fresh FK stream as the simulator."""
     fk = models.nets["fk"]
     simulator = StreamingSession(
-        fk.session, dict(zip(fk.state_inputs, fk.state_outputs, strict=True)),
-        dict.fromkeys(fk.state_inputs, fk.state_shape), ["y"],
+        fk.session,
+        dict(zip(fk.state_inputs, fk.state_outputs, strict=True)),
+        dict.fromkeys(fk.state_inputs, fk.state_shape),
+        ["y"],
     )
     pipeline = _pipeline(models, mode, ik, ppc or Config())
     p = plan(case)
@@ -128,15 +134,15 @@ def fk_sim(models: Models, case: Case, mode: str, ik: str = "ik",
         out = pipeline.step(i, t, _ahead(p.targets, i, la))
         (y,) = simulator.step({"x": out.p_cp.astype(np.float32).reshape(1, 1, -1)})
         achieved[i] = y.reshape(-1)
-    return Run("fk_sim", case, mode, _ik_label(mode, ik), p.targets[p.scored],
-               achieved[p.scored])
+    return Run("fk_sim", case, mode, _ik_label(mode, ik), p.targets[p.scored], achieved[p.scored])
 
 
 # ------------------------------------------------------------------------- closed loop
 
 
-def closed_loop(cfg: Config, models: Models, case: Case, mode: str, ik: str = "ik",
-                seed: int = 0) -> Run:
+def closed_loop(
+    cfg: Config, models: Models, case: Case, mode: str, ik: str = "ik", seed: int = 0
+) -> Run:
     """Run the daemon in lock-step against a fresh twin, a TARGET chunk every tick.
 
     The chunks carry the next `CHUNK` targets, as a client streaming the trajectory would;
@@ -161,10 +167,12 @@ def closed_loop(cfg: Config, models: Models, case: Case, mode: str, ik: str = "i
             daemon.inputs.put_targets(padded[i : i + CHUNK], steps.now, seq=i)
             record = steps.tick()
             if record.state is not State.RUN:
-                raise RuntimeError(f"daemon left RUN at tick {i}: {record.state.name} "
-                                   f"({record.reason})")
-    return Run("closed_loop", case, mode, _ik_label(mode, ik), p.targets[p.scored],
-               achieved[p.scored])
+                raise RuntimeError(
+                    f"daemon left RUN at tick {i}: {record.state.name} ({record.reason})"
+                )
+    return Run(
+        "closed_loop", case, mode, _ik_label(mode, ik), p.targets[p.scored], achieved[p.scored]
+    )
 
 
 # ------------------------------------------------------------------------------- suite
@@ -188,8 +196,11 @@ def suite(speeds: tuple[float, ...] = SPEEDS, loops: int = 3) -> Iterator[tuple[
             yield Case(shape, trajectories.QUASI_STATIC_SPEED_MM_S, 1), mode, "ik"
     for shape in SWEEPS:
         for mode in ("ik-only", "ppc", "ppc-ahead"):
-            yield Case(shape, 2 * (SWEEPS[shape][2] - SWEEPS[shape][1]) / SWEEP_PERIOD_S,
-                       loops), mode, "ik"
+            yield (
+                Case(shape, 2 * (SWEEPS[shape][2] - SWEEPS[shape][1]) / SWEEP_PERIOD_S, loops),
+                mode,
+                "ik",
+            )
 
 
 def run_suite(

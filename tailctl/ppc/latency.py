@@ -56,8 +56,13 @@ SETTLE = 10
 TICK_S = trajectories.TICK_S
 
 
-def bench(directory: str | Path, ticks: int = 2000, cold: int = 150,
-          min_kpa: float = 40.0, max_kpa: float = 210.0) -> dict[str, float | int | str]:
+def bench(
+    directory: str | Path,
+    ticks: int = 2000,
+    cold: int = 150,
+    min_kpa: float = 40.0,
+    max_kpa: float = 210.0,
+) -> dict[str, float | int | str]:
     """Time ``ticks`` ticks of each method on a circle at 75 mm/s; figures in µs.
 
     The methods take turns in blocks of `BLOCK` ticks (the first `SETTLE` untimed), so

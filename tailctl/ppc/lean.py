@@ -23,8 +23,20 @@ from onnx import helper, numpy_helper
 
 from tailctl.ppc.models import LoadedNet
 
-_BODY = ["Sub", "Div", "Transpose", "RNN", "Squeeze", "Transpose",
-         "MatMul", "Add", "MatMul", "Add", "Mul", "Add"]
+_BODY = [
+    "Sub",
+    "Div",
+    "Transpose",
+    "RNN",
+    "Squeeze",
+    "Transpose",
+    "MatMul",
+    "Add",
+    "MatMul",
+    "Add",
+    "Mul",
+    "Add",
+]
 
 
 @dataclass(frozen=True)
@@ -88,8 +100,15 @@ def lean_net(net: LoadedNet) -> LeanNet | None:
     m = (m1 @ m2) * y_std[None, :]
     c = (b1 @ m2 + b2) * y_std + y_mean
     attributes = {a.name: helper.get_attribute_value(a) for a in rnn.attribute}
-    return LeanNet(rnn.op_type, attributes, w_fold.astype(np.float32), r.astype(np.float32),
-                   b_fold.astype(np.float32), m.astype(np.float32), c.astype(np.float32))
+    return LeanNet(
+        rnn.op_type,
+        attributes,
+        w_fold.astype(np.float32),
+        r.astype(np.float32),
+        b_fold.astype(np.float32),
+        m.astype(np.float32),
+        c.astype(np.float32),
+    )
 
 
 def lean_nodes(
@@ -99,12 +118,15 @@ def lean_nodes(
     names = {k: f"{tag}_{k}" for k in ("W", "R", "B", "M", "C", "Y", "yh")}
     rnn_inputs = [x, names["W"], names["R"], names["B"], "", *states_in]
     # Y (all steps) is unused for one step: the new hidden state is the FC input.
-    rnn = helper.make_node(lean.op, rnn_inputs, [names["Y"], *states_out],
-                           name=f"{tag}_rnn", **lean.attributes)
+    rnn = helper.make_node(
+        lean.op, rnn_inputs, [names["Y"], *states_out], name=f"{tag}_rnn", **lean.attributes
+    )
     fc = [
         helper.make_node("MatMul", [states_out[0], names["M"]], [names["yh"]], name=f"{tag}_fc"),
         helper.make_node("Add", [names["yh"], names["C"]], [f"{tag}_y"], name=f"{tag}_bias"),
     ]
-    inits = [numpy_helper.from_array(a, names[k]) for k, a in
-             (("W", lean.w), ("R", lean.r), ("B", lean.b), ("M", lean.m), ("C", lean.c))]
+    inits = [
+        numpy_helper.from_array(a, names[k])
+        for k, a in (("W", lean.w), ("R", lean.r), ("B", lean.b), ("M", lean.m), ("C", lean.c))
+    ]
     return [rnn, *fc], inits

@@ -96,8 +96,9 @@ def fit_ridge(
     t = np.asarray(targets, dtype=np.float64)
     p = np.asarray(pressures, dtype=np.float64)
     if t.ndim != 2 or t.shape[1] != 2 or p.shape != (t.shape[0], N_CHANNELS):
-        raise ValueError(f"need targets (n, 2) and pressures (n, {N_CHANNELS}), got "
-                         f"{t.shape} and {p.shape}")
+        raise ValueError(
+            f"need targets (n, 2) and pressures (n, {N_CHANNELS}), got {t.shape} and {p.shape}"
+        )
     if t.shape[0] < 3:
         raise ValueError("need at least 3 samples to fit")
     if not (np.isfinite(t).all() and np.isfinite(p).all()):
@@ -108,8 +109,12 @@ def fit_ridge(
     b = p_mean - t_mean @ w
     rmse = float(np.sqrt(np.mean((t @ w + b - p) ** 2)))
     return LinearMap(
-        coef=w.tolist(), intercept=b.tolist(), alpha=float(alpha), n_samples=int(t.shape[0]),
-        train_rmse={"kpa": rmse}, **info,
+        coef=w.tolist(),
+        intercept=b.tolist(),
+        alpha=float(alpha),
+        n_samples=int(t.shape[0]),
+        train_rmse={"kpa": rmse},
+        **info,
     )
 
 
@@ -120,6 +125,10 @@ def fit_dataset(ds: Dataset, alpha: float = 1.0, command: str = "") -> LinearMap
         raise ValueError("the data set has no training sets")
     targets = np.concatenate([s.tip for s in train])
     pressures = np.concatenate([s.kpa for s in train])
-    data = {"fingerprint": ds.fingerprint(), "train_sets": [s.name for s in train],
-            "test_sets": [ds.sets[i].name for i in ds.test], "source": ds.source}
+    data = {
+        "fingerprint": ds.fingerprint(),
+        "train_sets": [s.name for s in train],
+        "test_sets": [ds.sets[i].name for i in ds.test],
+        "source": ds.source,
+    }
     return fit_ridge(targets, pressures, alpha, data=data, command=command)

@@ -108,8 +108,9 @@ def _check_io(
         )
         if not matches:
             shown = ["T" if w is None else w for w in want]
-            raise ModelError(f"{where}: {kind} {v.name!r} has shape {got}, metadata implies "
-                             f"{shown} (T dynamic)")
+            raise ModelError(
+                f"{where}: {kind} {v.name!r} has shape {got}, metadata implies {shown} (T dynamic)"
+            )
 
 
 def _graph_constants(graph: onnx.GraphProto) -> list[np.ndarray]:
@@ -117,17 +118,17 @@ def _graph_constants(graph: onnx.GraphProto) -> list[np.ndarray]:
     tensors = [numpy_helper.to_array(t) for t in graph.initializer]
     for node in graph.node:
         if node.op_type == "Constant":
-            tensors.extend(
-                numpy_helper.to_array(a.t) for a in node.attribute if a.type == a.TENSOR
-            )
+            tensors.extend(numpy_helper.to_array(a.t) for a in node.attribute if a.type == a.TENSOR)
     return [t.astype(np.float64).ravel() for t in tensors if t.dtype.kind == "f"]
 
 
 def _check_normalisation(where: str, meta: ModelMetadata, graph: onnx.GraphProto) -> None:
     """The mean/std of the metadata must be the ones the graph applies (as x or 1/x)."""
     if meta.normalisation.get("in_graph") is not True:
-        raise ModelError(f"{where}: normalisation.in_graph must be true (the runtime feeds "
-                         "physical units and does not normalise)")
+        raise ModelError(
+            f"{where}: normalisation.in_graph must be true (the runtime feeds "
+            "physical units and does not normalise)"
+        )
     constants = _graph_constants(graph)
     for key in ("input_mean", "input_std", "output_mean", "output_std"):
         want = meta.norm(key)
@@ -138,8 +139,10 @@ def _check_normalisation(where: str, meta: ModelMetadata, graph: onnx.GraphProto
             for w in candidates
         )
         if not found:
-            raise ModelError(f"{where}: normalisation.{key} of the metadata is not in the graph "
-                             "(model and metadata come from different exports?)")
+            raise ModelError(
+                f"{where}: normalisation.{key} of the metadata is not in the graph "
+                "(model and metadata come from different exports?)"
+            )
 
 
 def _expected_io(meta: ModelMetadata, seq: int | None) -> tuple[dict, dict]:
@@ -164,8 +167,9 @@ def read_metadata(directory: Path, name: str) -> ModelMetadata:
         raise ModelError(f"{path}: metadata is for {meta.name!r}, not {name!r}")
     want_in, want_out = feature_names(name)
     if meta.inputs != want_in or meta.outputs != want_out:
-        raise ModelError(f"{path}: features {meta.inputs} → {meta.outputs}, expected "
-                         f"{want_in} → {want_out}")
+        raise ModelError(
+            f"{path}: features {meta.inputs} → {meta.outputs}, expected {want_in} → {want_out}"
+        )
     return meta
 
 

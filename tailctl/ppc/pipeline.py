@@ -119,8 +119,10 @@ class Pipeline:
         fk = models.nets.get("fk")
         self._estimator = (
             StreamingSession(
-                fk.session, dict(zip(fk.state_inputs, fk.state_outputs, strict=True)),
-                dict.fromkeys(fk.state_inputs, fk.state_shape), ["y"],
+                fk.session,
+                dict(zip(fk.state_inputs, fk.state_outputs, strict=True)),
+                dict.fromkeys(fk.state_inputs, fk.state_shape),
+                ["y"],
             )
             if fk is not None
             else None
@@ -201,17 +203,27 @@ class Pipeline:
 
 
 def open_pipeline(
-    directory: str | Path, mode: str, min_kpa: float, max_kpa: float, fused: bool = True,
+    directory: str | Path,
+    mode: str,
+    min_kpa: float,
+    max_kpa: float,
+    fused: bool = True,
     ahead_ticks: int = 8,
 ) -> Pipeline:
     """Load a models folder and start in ``mode``: `PipelineError` naming what is wrong."""
-    return Pipeline(load_models(directory), mode, min_kpa, max_kpa, fused=fused,
-                    ahead_ticks=ahead_ticks)
+    return Pipeline(
+        load_models(directory), mode, min_kpa, max_kpa, fused=fused, ahead_ticks=ahead_ticks
+    )
 
 
 def pipeline_from_config(cfg: Config) -> Pipeline:
     """The daemon's pipeline: ``ppc.models_dir`` (unset: the shipped models), ``ppc.mode``,
     ``ppc.ahead_ticks``, clipped to ``limits``; `PipelineError` names what is wrong."""
     directory = models_dir(cfg.resolve(cfg.ppc.models_dir) if cfg.ppc.models_dir else None)
-    return open_pipeline(directory, cfg.ppc.mode, cfg.limits.min_kpa, cfg.limits.max_kpa,
-                         ahead_ticks=cfg.ppc.ahead_ticks)
+    return open_pipeline(
+        directory,
+        cfg.ppc.mode,
+        cfg.limits.min_kpa,
+        cfg.limits.max_kpa,
+        ahead_ticks=cfg.ppc.ahead_ticks,
+    )

@@ -20,8 +20,10 @@ from tailctl.ppc.evaluate import NON_STATIC, QUASI_STATIC, SWEEPS, Run, hysteres
 
 #: The compensated modes whose gain over IK-only the report states.
 AIMED = ("ppc", "ppc-ahead", "ppc-ikp")
-WHERE_TITLE = {"fk_sim": "FK-simulation (FK net as simulator)",
-               "closed_loop": "Closed loop on the twin (daemon, real drivers, mock buses)"}
+WHERE_TITLE = {
+    "fk_sim": "FK-simulation (FK net as simulator)",
+    "closed_loop": "Closed loop on the twin (daemon, real drivers, mock buses)",
+}
 
 
 def _label(row: dict[str, Any]) -> str:
@@ -34,13 +36,20 @@ def reductions(runs: Sequence[Run], mode: str = "ppc") -> list[dict[str, Any]]:
     for r in runs:
         if r.case.shape in NON_STATIC and r.ik != "ik_gru":
             by[(r.where, r.case.shape, r.case.speed_mm_s)][r.mode] = scoring.rmse_yz(
-                r.target, r.achieved)
+                r.target, r.achieved
+            )
     out = []
     for (where, shape, speed), modes in by.items():
         if "ik-only" in modes and mode in modes:
-            out.append({"where": where, "shape": shape, "speed_mm_s": speed, "mode": mode,
-                        "reduction_pct": round(scoring.reduction_pct(modes["ik-only"],
-                                                                     modes[mode]), 1)})
+            out.append(
+                {
+                    "where": where,
+                    "shape": shape,
+                    "speed_mm_s": speed,
+                    "mode": mode,
+                    "reduction_pct": round(scoring.reduction_pct(modes["ik-only"], modes[mode]), 1),
+                }
+            )
     return out
 
 
@@ -51,15 +60,21 @@ def summary(runs: Sequence[Run]) -> dict[str, Any]:
         mine = [r for r in runs if r.where == where]
         if not mine:
             continue
-        ppc = [r.row()["nrmse_pct"] for r in mine if r.mode == "ppc" and r.case.shape in
-               NON_STATIC]
+        ppc = [r.row()["nrmse_pct"] for r in mine if r.mode == "ppc" and r.case.shape in NON_STATIC]
         red = {m: [x["reduction_pct"] for x in reductions(mine, m)] for m in AIMED}
-        hyst = {f"{r.case.shape} {r.mode}": round(hysteresis_pct(r), 1)
-                for r in mine if r.case.shape in SWEEPS}
+        hyst = {
+            f"{r.case.shape} {r.mode}": round(hysteresis_pct(r), 1)
+            for r in mine
+            if r.case.shape in SWEEPS
+        }
         result[where] = {
             "ppc_nrmse_max_pct": round(max(ppc), 2) if ppc else None,
-            **{f"{m.replace('-', '_')}_reduction_mean_pct":
-               round(float(np.mean(red[m])), 1) if red[m] else None for m in AIMED},
+            **{
+                f"{m.replace('-', '_')}_reduction_mean_pct": round(float(np.mean(red[m])), 1)
+                if red[m]
+                else None
+                for m in AIMED
+            },
             "hysteresis_pct": hyst,
         }
     return result
@@ -69,28 +84,44 @@ def markdown(runs: Sequence[Run], bench: dict[str, Any] | None = None) -> str:
     lines = ["# PPC evaluation", ""]
     s = summary(runs)
     for where, figures in s.items():
-        cuts = ", ".join(f"{m} {figures[m.replace('-', '_') + '_reduction_mean_pct']} %"
-                         for m in AIMED)
-        lines.append(f"- **{WHERE_TITLE[where]}**: worst PPC nRMSE "
-                     f"{figures['ppc_nrmse_max_pct']} % of 200 mm; mean RMSE reduction vs "
-                     f"IK-only: {cuts}")
+        cuts = ", ".join(
+            f"{m} {figures[m.replace('-', '_') + '_reduction_mean_pct']} %" for m in AIMED
+        )
+        lines.append(
+            f"- **{WHERE_TITLE[where]}**: worst PPC nRMSE "
+            f"{figures['ppc_nrmse_max_pct']} % of 200 mm; mean RMSE reduction vs "
+            f"IK-only: {cuts}"
+        )
     lines.append("")
     for where in ("fk_sim", "closed_loop"):
         rows = [r.row() for r in runs if r.where == where]
         if not rows:
             continue
-        lines += [f"## {WHERE_TITLE[where]}", "",
-                  "| shape | mm/s | mode | RMSE Y mm | RMSE Z mm | nRMSE % |",
-                  "|---|---:|---|---:|---:|---:|"]
-        lines += [f"| {r['shape']} | {r['speed_mm_s']:g} | {_label(r)} | {r['rmse_y_mm']:.2f} | "
-                  f"{r['rmse_z_mm']:.2f} | {r['nrmse_pct']:.2f} |" for r in rows
-                  if r["shape"] not in SWEEPS]
-        lines += ["", "Reduction of the mean (Y, Z) RMSE vs IK-only (%):", "",
-                  "| shape | mm/s | " + " | ".join(AIMED) + " |",
-                  "|---|---:|" + "---:|" * len(AIMED)]
+        lines += [
+            f"## {WHERE_TITLE[where]}",
+            "",
+            "| shape | mm/s | mode | RMSE Y mm | RMSE Z mm | nRMSE % |",
+            "|---|---:|---|---:|---:|---:|",
+        ]
+        lines += [
+            f"| {r['shape']} | {r['speed_mm_s']:g} | {_label(r)} | {r['rmse_y_mm']:.2f} | "
+            f"{r['rmse_z_mm']:.2f} | {r['nrmse_pct']:.2f} |"
+            for r in rows
+            if r["shape"] not in SWEEPS
+        ]
+        lines += [
+            "",
+            "Reduction of the mean (Y, Z) RMSE vs IK-only (%):",
+            "",
+            "| shape | mm/s | " + " | ".join(AIMED) + " |",
+            "|---|---:|" + "---:|" * len(AIMED),
+        ]
         mine = [r for r in runs if r.where == where]
-        red = {(x["shape"], x["speed_mm_s"], x["mode"]): x["reduction_pct"]
-               for m in AIMED for x in reductions(mine, m)}
+        red = {
+            (x["shape"], x["speed_mm_s"], x["mode"]): x["reduction_pct"]
+            for m in AIMED
+            for x in reductions(mine, m)
+        }
         for shape, speed in sorted({(k[0], k[1]) for k in red}):
             cells = " | ".join(str(red.get((shape, speed, m), "–")) for m in AIMED)
             lines.append(f"| {shape} | {speed:g} | {cells} |")
@@ -101,8 +132,11 @@ def markdown(runs: Sequence[Run], bench: dict[str, Any] | None = None) -> str:
         lines.append("")
     if bench is not None:
         lines += ["## Latency (`tailctl bench ppc`)", "", "```", json.dumps(bench), "```", ""]
-    lines += ["nRMSE = the worse axis' RMSE / 200 mm workspace. Non-static shapes: radius 60 mm; "
-              f"quasi-static: {', '.join(QUASI_STATIC)} at 15 mm/s with 1 s dwells.", ""]
+    lines += [
+        "nRMSE = the worse axis' RMSE / 200 mm workspace. Non-static shapes: radius 60 mm; "
+        f"quasi-static: {', '.join(QUASI_STATIC)} at 15 mm/s with 1 s dwells.",
+        "",
+    ]
     return "\n".join(lines)
 
 
@@ -133,20 +167,35 @@ def write(runs: Sequence[Run], out: Path, bench: dict[str, Any] | None = None) -
     """eval.md, eval.json and one PNG per place and non-static shape at its middle speed."""
     out.mkdir(parents=True, exist_ok=True)
     rows = [r.row() for r in runs]
-    data = {"rows": rows, "reductions": [x for m in AIMED for x in reductions(runs, m)],
-            "summary": summary(runs), "bench": bench}
+    data = {
+        "rows": rows,
+        "reductions": [x for m in AIMED for x in reductions(runs, m)],
+        "summary": summary(runs),
+        "bench": bench,
+    }
     written = [out / "eval.md", out / "eval.json"]
     written[0].write_text(markdown(runs, bench))
     written[1].write_text(json.dumps(data, indent=1) + "\n")
     for where in ("fk_sim", "closed_loop"):
         for shape in NON_STATIC + tuple(SWEEPS):
-            mine = [r for r in runs if r.where == where and r.case.shape == shape
-                    and r.mode in ("ik-only", *AIMED) and r.ik != "ik_gru"]
+            mine = [
+                r
+                for r in runs
+                if r.where == where
+                and r.case.shape == shape
+                and r.mode in ("ik-only", *AIMED)
+                and r.ik != "ik_gru"
+            ]
             if not mine:
                 continue
             speeds = sorted({r.case.speed_mm_s for r in mine})
             speed = speeds[len(speeds) // 2]
             chosen = [r for r in mine if r.case.speed_mm_s == speed]
-            written.append(plot(chosen, out / f"{where}_{shape}.png",
-                                f"{WHERE_TITLE[where]}\n{shape} at {speed:g} mm/s"))
+            written.append(
+                plot(
+                    chosen,
+                    out / f"{where}_{shape}.png",
+                    f"{WHERE_TITLE[where]}\n{shape} at {speed:g} mm/s",
+                )
+            )
     return written

@@ -61,12 +61,16 @@ def main() -> None:
     ap.add_argument("--models", type=Path, default=SHIPPED_MODELS)
     ap.add_argument("--mode", default="ppc")
     ap.add_argument("--seconds", type=float, default=20.0)
-    ap.add_argument("--frozen-twin", action="store_true",
-                    help="do not run the twin's wall-clock thread (isolates its GIL share)")
+    ap.add_argument(
+        "--frozen-twin",
+        action="store_true",
+        help="do not run the twin's wall-clock thread (isolates its GIL share)",
+    )
     args = ap.parse_args()
     cfg = with_backend(load(None), "mock")
-    pipeline = TimedPipeline(open_pipeline(args.models, args.mode, cfg.limits.min_kpa,
-                                           cfg.limits.max_kpa))
+    pipeline = TimedPipeline(
+        open_pipeline(args.models, args.mode, cfg.limits.min_kpa, cfg.limits.max_kpa)
+    )
     path = trajectories.circle(repeat=1 + round(args.seconds / 5))
     stop = threading.Event()
     with SimRig(cfg) as rig:
@@ -77,8 +81,9 @@ def main() -> None:
             i = 0
             daemon.inputs.put_command(Command.RESUME, time.monotonic())
             while not stop.wait(daemon.period):
-                daemon.inputs.put_targets(path[i % len(path) : i % len(path) + 16],
-                                          time.monotonic(), seq=i)
+                daemon.inputs.put_targets(
+                    path[i % len(path) : i % len(path) + 16], time.monotonic(), seq=i
+                )
                 i += 1
 
         feeder = threading.Thread(target=feed, daemon=True)
@@ -99,15 +104,25 @@ def main() -> None:
                 runner.stop()
     lat = daemon.loop.lateness_us()
     ppc = np.asarray(pipeline.ns[10:], dtype=float) / 1e3
-    print(json.dumps({
-        "rate_hz": cfg.control.rate_hz, "seconds": args.seconds, "ticks": daemon.ticks,
-        "mode": args.mode, "sched": loop.sched, "twin_running": not args.frozen_twin,
-        "lateness_p50_us": round(lat["p50"], 1), "lateness_p99_us": round(lat["p99"], 1),
-        "lateness_max_us": round(lat["max"], 1), "overruns": daemon.loop.overruns,
-        "ppc_ticks": int(ppc.size),
-        "ppc_tick_median_us": round(float(np.median(ppc)), 1) if ppc.size else None,
-        "ppc_tick_p99_us": round(float(np.percentile(ppc, 99)), 1) if ppc.size else None,
-    }))
+    print(
+        json.dumps(
+            {
+                "rate_hz": cfg.control.rate_hz,
+                "seconds": args.seconds,
+                "ticks": daemon.ticks,
+                "mode": args.mode,
+                "sched": loop.sched,
+                "twin_running": not args.frozen_twin,
+                "lateness_p50_us": round(lat["p50"], 1),
+                "lateness_p99_us": round(lat["p99"], 1),
+                "lateness_max_us": round(lat["max"], 1),
+                "overruns": daemon.loop.overruns,
+                "ppc_ticks": int(ppc.size),
+                "ppc_tick_median_us": round(float(np.median(ppc)), 1) if ppc.size else None,
+                "ppc_tick_p99_us": round(float(np.percentile(ppc, 99)), 1) if ppc.size else None,
+            }
+        )
+    )
 
 
 if __name__ == "__main__":
