@@ -25,6 +25,7 @@ from tailctl.config import N_CHANNELS, Config, with_backend
 from tailctl.daemon import Runtime, TickRecord, recording_header
 from tailctl.hal.rig import Hardware, open_hardware
 from tailctl.net.protocol import STATE_NAMES, Command, Kind, encode_command, encode_samples
+from tailctl.ppc import trajectories
 from tailctl.telemetry import logs
 from tailctl.telemetry.recorder import Recorder
 from tailctl.telemetry.sdnotify import Notifier
@@ -201,14 +202,28 @@ def _monitor(args: argparse.Namespace) -> int:
 
 
 class _Sender(threading.Thread):
-    """PRESSURE set-points at about the tick rate, at random phases, stamped with the
-    monotonic clock so the daemon-side write time gives the UDP → valve latency."""
+    """Datagrams at about the tick rate, at random phases, stamped with the monotonic clock:
+    PRESSURE set-points (the daemon-side write time gives the UDP → valve latency), or
+    TARGET chunks of a circle (the PPC runs every tick)."""
 
-    def __init__(self, address: tuple[str, int], rate_hz: float, stop: threading.Event) -> None:
+    CHUNK = 25
+
+    def __init__(
+        self, address: tuple[str, int], rate_hz: float, stop: threading.Event, targets: bool
+    ) -> None:
         super().__init__(name="bench-sender", daemon=True)
         self.address, self.rate_hz, self.stop_event = address, rate_hz, stop
+        self.path = trajectories.circle(period_s=1.0 / rate_hz) if targets else None
         self.cpu_s = 0.0
         self.sent = 0
+
+    def _datagram(self, rng: np.random.Generator, seq: int) -> bytes:
+        stamp = time.monotonic_ns() // 1000
+        if self.path is None:
+            rows = rng.uniform(60.0, 160.0, (1, N_CHANNELS))
+            return encode_samples(Kind.PRESSURE, rows, seq, stamp)
+        at = np.arange(self.sent, self.sent + self.CHUNK) % len(self.path)
+        return encode_samples(Kind.TARGET, self.path[at], seq, stamp)
 
     def run(self) -> None:
         cpu0 = time.thread_time()
@@ -220,9 +235,7 @@ class _Sender(threading.Thread):
             period = 1.0 / self.rate_hz
             while not self.stop_event.wait(period * rng.uniform(0.5, 1.5)):
                 seq += 1
-                rows = rng.uniform(60.0, 160.0, (1, N_CHANNELS))
-                data = encode_samples(Kind.PRESSURE, rows, seq, time.monotonic_ns() // 1000)
-                sock.sendto(data, self.address)
+                sock.sendto(self._datagram(rng, seq), self.address)
                 self.sent += 1
         self.cpu_s = time.thread_time() - cpu0
 
@@ -238,10 +251,12 @@ def bench_loop(
     rate_hz: float,
     realtime_priority: int | None = None,
     hardware: Hardware | None = None,
+    targets: bool = False,
 ) -> dict[str, Any]:
     """Run the daemon with a local sender and subscriber; return the figures.
 
-    On mock buses unless ``hardware`` is given (the HIL timing check passes the real rig).
+    On mock buses unless ``hardware`` is given (the HIL timing check passes the real rig);
+    with ``targets`` the input is TARGET chunks and the PPC (shipped or configured) runs.
     """
     import dataclasses
 
@@ -262,7 +277,13 @@ def bench_loop(
     cfg = dataclasses.replace(cfg, net=dataclasses.replace(cfg.net, telemetry=(listen,)))
     if hardware is None:
         hardware = open_hardware(cfg)
-    runtime = Runtime(cfg, hardware, notifier=Notifier({}))
+    pipeline = None
+    if targets:
+        pipeline, why_not = _pipeline(cfg)
+        if pipeline is None:
+            hardware.close()
+            raise UsageError(f"bench loop --input target: {why_not}")
+    runtime = Runtime(cfg, hardware, pipeline=pipeline, notifier=Notifier({}))
     daemon = runtime.daemon
     latencies: list[float] = []
     last_applied: list[Any] = [None]
@@ -284,7 +305,7 @@ def bench_loop(
         task = asyncio.ensure_future(runtime.run())
         while runtime.publisher is None:
             await asyncio.sleep(0.01)
-        sender = _Sender(runtime.server.address, rate_hz, stop)
+        sender = _Sender(runtime.server.address, rate_hz, stop, targets)
         sender.start()
         wall0, cpu0 = time.monotonic(), _cpu_s()
         drained = 0
@@ -306,6 +327,7 @@ def bench_loop(
         udp = np.asarray(latencies) * 1e6
         figures.update(
             rate_hz=rate_hz,
+            input="target" if targets else "pressure",
             seconds=round(wall, 2),
             ticks=daemon.ticks,
             lateness_p50_us=round(float(np.percentile(lat, 50)), 1),
@@ -337,7 +359,13 @@ def _bench_loop(args: argparse.Namespace) -> int:
     if args.seconds <= 0 or not 1.0 <= args.rate <= 500.0:
         raise UsageError("--seconds must be positive and --rate within 1..500 Hz")
     logs.configure("warning", "json")
-    figures = bench_loop(config_from_args(args), args.seconds, args.rate, args.realtime)
+    figures = bench_loop(
+        config_from_args(args),
+        args.seconds,
+        args.rate,
+        args.realtime,
+        targets=args.input == "target",
+    )
     logs.flush()
     if args.json:
         print(json.dumps(figures))
@@ -383,5 +411,11 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         type=int,
         metavar="PRIO",
         help="SCHED_FIFO priority of the tick thread, 0 = off (default: control.realtime_priority)",
+    )
+    p.add_argument(
+        "--input",
+        choices=("pressure", "target"),
+        default="pressure",
+        help="PRESSURE set-points (UDP → valve latency), or TARGET chunks with the PPC on",
     )
     p.set_defaults(func=_bench_loop)
