@@ -40,8 +40,6 @@ def session_options() -> ort.SessionOptions:
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     so.add_session_config_entry("session.inter_op.allow_spinning", "0")
-    # A decaying LSTM state can reach denormal floats, which are slow on most CPUs.
-    so.add_session_config_entry("session.set_denormal_as_zero", "1")
     so.log_severity_level = 3
     return so
 
