@@ -245,8 +245,6 @@ class Daemon:
         self.targets = TargetBuffer(width=2, history=cfg.net.history_samples)
         self._taken: dict[str, Chunk | None] = {"pressure": None, "target": None}
         self._applied: Chunk | None = None
-        bank = hardware.valves
-        self._expanders = list({id(c): c for c in (bank.inflate, bank.deflate)}.values())
 
     def start(self, now: float) -> None:
         """INIT → IDLE. `open_hardware` has already written "all valves off" first."""
@@ -404,11 +402,7 @@ class Daemon:
         dead expander shows within a tick and a corrupted latch is restored."""
         bank = self.hw.valves
         try:
-            before = [chip.shadow for chip in self._expanders]
-            bank.write(states)
-            for chip, word in zip(self._expanders, before, strict=True):
-                if chip.shadow == word:
-                    chip.write_word(word)
+            bank.write(states, refresh=True)
             return True
         except HardwareError as exc:
             self.supervisor.bus_error(now, str(exc))

@@ -189,3 +189,18 @@ def test_guard_blocks_flow_past_the_limits() -> None:
     names = [s.name for s in guarded]
     assert names[:5] == ["INFLATE", "HOLD", "HOLD", "INFLATE", "INFLATE"]
     assert names[5:] == ["DEFLATE", "HOLD", "HOLD", "DEFLATE", "DEFLATE"]
+
+
+def test_refresh_rewrites_unchanged_latches() -> None:
+    bus, bank, _ = _bank()
+    bank.open()
+    bank.set_channel(1, ValveState.INFLATE)
+    writes = len(bus.history)
+    bank.write(bank.states)  # nothing changed: no transaction
+    assert len(bus.history) == writes
+    bus.chips[0x21].latch = 0x0000  # a glitch corrupted the deflate latch
+    bank.write(bank.states, refresh=True)
+    assert bus.chips[0x21].latch == 0xFFFF and bus.chips[0x20].latch == 0xFFFF & ~(1 << 1)
+    bus.detach(0x21)
+    with pytest.raises(ExpanderError, match="0x21"):
+        bank.write(bank.states, refresh=True)

@@ -102,13 +102,24 @@ class ValveBank:
         self.deflate.set_pins(self._deflate_mask, open_word(self.cfg, "deflate", deflating))
         self.writes += 1
 
-    def write(self, states: Sequence[ValveState]) -> None:
-        """Set all 10 channels; channels that change direction are shut in between."""
+    def write(self, states: Sequence[ValveState], refresh: bool = False) -> None:
+        """Set all 10 channels; channels that change direction are shut in between.
+
+        With ``refresh`` an expander whose word did not change gets it again, so a dead
+        expander shows within one write and a corrupted latch is restored.
+        """
         if len(states) != N_CHANNELS:
             raise ValueError(f"expected {N_CHANNELS} channel states, got {len(states)}")
         target = tuple(ValveState(s) for s in states)
-        if target == self.states:
-            return
+        before = (self.inflate.shadow, self.deflate.shadow)
+        if target != self.states:
+            self._transition(target)
+        if refresh:
+            for chip, word in zip((self.inflate, self.deflate), before, strict=True):
+                if chip.shadow == word:
+                    chip.write_word(word)
+
+    def _transition(self, target: tuple[ValveState, ...]) -> None:
         reversing = [
             old is not ValveState.HOLD and new is not ValveState.HOLD and old is not new
             for old, new in zip(self.states, target, strict=True)

@@ -5,7 +5,8 @@
 pipeline in TARGET mode, a feeder thread putting a 16-sample chunk of a circle into the
 daemon's input slot every tick (the slot the UDP server fills), and prints one JSON object:
 tick lateness p50/p99/max (µs), overruns, and the PPC's own time per tick (step + FK
-estimate, µs). `tailctl bench loop` measures the same loop with PRESSURE input over UDP.
+estimate, µs). `tailctl bench loop --input target` runs the loop with TARGET input over
+UDP on mock buses, without the twin and without the PPC's own timing.
 """
 
 from __future__ import annotations
