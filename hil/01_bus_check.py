@@ -6,6 +6,8 @@ on the digital twin, `--help` for the options. Prints PASS/FAIL with its figures
 JSON + Markdown results to hil-results/.
 """
 
-from tailctl.commands.check import main
+import sys
 
-raise SystemExit(main("bus"))
+from tailctl.cli import main
+
+raise SystemExit(main(["check", "bus", *sys.argv[1:]]))

@@ -7,6 +7,8 @@ for the options. Prints PASS/FAIL with its figures and writes JSON + Markdown re
 hil-results/.
 """
 
-from tailctl.commands.check import main
+import sys
 
-raise SystemExit(main("hysteresis"))
+from tailctl.cli import main
+
+raise SystemExit(main(["check", "hysteresis", *sys.argv[1:]]))

@@ -3,6 +3,10 @@
 Each verb group lives in `tailctl.commands.<name>` and exposes ``register(subparsers,
 common)``; a handler returns the exit code: 0 ok, 1 fault, 2 usage. Known failures (a bad
 config, an unreachable device) print one line naming the cause instead of a traceback.
+
+The parser is built with the core dependencies only (the Pi's install): a command module
+imports offline code (the twin, training, evaluation) inside its handlers, and a handler that
+reaches a package of a missing extra ends in one line naming the extra, exit 2.
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ import importlib
 import os
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 from tailctl import __version__
 from tailctl.config import Config, ConfigError, load, with_backend
@@ -33,8 +38,35 @@ COMMAND_MODULES = (
 )
 
 
+#: Third-party packages of each optional extra (pyproject.toml), by import name.
+EXTRAS: dict[str, tuple[str, ...]] = {
+    "sim": ("mujoco", "numba", "matplotlib"),
+    "train": ("torch",),
+    "gpiod": ("gpiod",),
+}
+
+_BENCH_GROUPS: dict[int, Any] = {}
+
+
 class UsageError(Exception):
     """A request that cannot be carried out as given (exit 2)."""
+
+
+def missing_extra(exc: ModuleNotFoundError) -> str | None:
+    """The extra whose package an import failed to find, or None (a real bug: re-raise)."""
+    top = (exc.name or "").split(".")[0]
+    return next((extra for extra, names in EXTRAS.items() if top in names), None)
+
+
+def bench_group(sub: Any) -> Any:
+    """The ``bench`` verb's sub-commands group, created by whichever module registers first."""
+    parser = sub.choices.get("bench")
+    if parser is None:
+        parser = sub.add_parser("bench", help="benchmarks that print figures")
+        group = parser.add_subparsers(dest="bench_what", metavar="WHAT")
+        group.required = True
+        _BENCH_GROUPS[id(parser)] = group
+    return _BENCH_GROUPS[id(parser)]
 
 
 def common_options() -> argparse.ArgumentParser:
@@ -79,6 +111,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_FAULT
     except UsageError as exc:
         print(f"tailctl: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except ModuleNotFoundError as exc:
+        extra = missing_extra(exc)
+        if extra is None:
+            raise
+        print(
+            f"tailctl {args.verb}: needs the '{extra}' extra: pip install 'tailctl[{extra}]'"
+            f" (missing {exc.name})",
+            file=sys.stderr,
+        )
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("tailctl: interrupted", file=sys.stderr)

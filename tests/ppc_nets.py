@@ -1,7 +1,7 @@
 """Random-weight nets in the DESIGN §5 streaming form, exported by the tests themselves.
 
 They stand in for trained models wherever a test needs real ONNX files with known shapes and
-metadata in the `tailctl.learn.metadata` format: the loader's validation, the pipeline's
+metadata in the `tailctl.ppc.metadata` format: the loader's validation, the pipeline's
 arithmetic, the daemon's refusal of a bad model. Tiny sizes keep the tests fast.
 """
 
@@ -13,7 +13,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from tailctl.learn import metadata as md
+from tailctl.ppc import metadata as md
 
 torch.set_num_threads(1)
 

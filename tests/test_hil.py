@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from tailctl.commands.check import main
+from tailctl.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def run(
     capsys: pytest.CaptureFixture[str], tmp_path: Path, check: str, *args: str
 ) -> tuple[int, str, dict]:
-    code = main(check, ["--sim", "--out", str(tmp_path), *args])
+    code = main(["check", check, "--sim", "--out", str(tmp_path), *args])
     out = capsys.readouterr().out
     (result,) = [json.loads(p.read_text()) for p in tmp_path.glob(f"{check}-*.json")]
     for p in tmp_path.iterdir():

@@ -7,7 +7,7 @@ import pytest
 
 from tailctl.learn import dataset as dsmod
 from tailctl.learn import sync
-from tailctl.learn.metadata import IKP_LOOKAHEAD
+from tailctl.ppc.metadata import IKP_LOOKAHEAD
 
 
 def _static_tail(seconds: float, rng: np.random.Generator):

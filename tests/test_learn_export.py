@@ -10,9 +10,9 @@ import pytest
 import torch
 
 from tailctl.learn import export as ex
-from tailctl.learn.metadata import MetadataError, ModelMetadata
 from tailctl.learn.nets import TABLE_I, build
 from tailctl.learn.train import TrainConfig, fit
+from tailctl.ppc.metadata import MetadataError, ModelMetadata
 from tailctl.ppc.models import load_net
 
 torch.set_num_threads(1)

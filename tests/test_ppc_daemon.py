@@ -11,12 +11,11 @@ import numpy as np
 import pytest
 from ppc_nets import export_set
 
-from tailctl.commands.daemon import _pipeline
 from tailctl.config import Config, load, with_backend
 from tailctl.control.safety import Command, State
 from tailctl.control.valves import clamp_setpoints
 from tailctl.daemon import Daemon, LockStep
-from tailctl.ppc.pipeline import Pipeline, load_models
+from tailctl.ppc.pipeline import Pipeline, load_models, pipeline_or_reason
 from tailctl.ppc.stream import StreamingSession
 from tailctl.sim import SimRig
 
@@ -57,7 +56,7 @@ def test_bad_model_at_start_refuses_target_mode_and_pressure_still_works(
     d = Path(shutil.copytree(good, tmp_path / "m"))
     expected = _damage(d, how)
     cfg = _cfg(d)
-    pipeline, why_not = _pipeline(cfg)  # what `tailctl run` does at start
+    pipeline, why_not = pipeline_or_reason(cfg)  # what `tailctl run` does at start
     assert pipeline is None
     assert why_not is not None and "mode ppc unavailable" in why_not and expected in why_not
     with SimRig(cfg) as rig:

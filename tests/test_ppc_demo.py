@@ -9,7 +9,7 @@ import pytest
 from ppc_nets import export_set
 
 from tailctl.config import load
-from tailctl.ppc import demo, evaluate
+from tailctl.evaluation import demo, evaluate
 
 
 @pytest.fixture(scope="module")

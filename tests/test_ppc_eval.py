@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from ppc_nets import export_set
 
+from tailctl.bench.ppc import WindowPPC, bench
 from tailctl.cli import main
 from tailctl.config import load, with_backend
-from tailctl.ppc import evaluate, report, scoring
+from tailctl.evaluation import evaluate, report, scoring
 from tailctl.ppc.chain import FusedChain
-from tailctl.ppc.latency import WindowPPC, bench
 from tailctl.ppc.models import load_net
 from tailctl.ppc.pipeline import load_models
 from tailctl.ppc.stream import StreamingSession

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from tailctl.learn.dataset import Dataset, SetData
-from tailctl.ppc.linear import FILENAME, LinearMap, LinearMapError, fit_dataset, fit_ridge
+from tailctl.learn.ridge import fit_dataset, fit_ridge
+from tailctl.ppc.linear import FILENAME, LinearMap, LinearMapError
 
 
 def _data(n: int = 500, noise: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -11,7 +11,7 @@ import onnx
 import pytest
 from ppc_nets import export_net, export_set
 
-from tailctl.learn.metadata import sha256_file
+from tailctl.ppc.metadata import sha256_file
 from tailctl.ppc.models import ModelError, load_net, session_options
 from tailctl.ppc.stream import StreamingSession
 

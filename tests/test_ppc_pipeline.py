@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from ppc_nets import export_set
 
-from tailctl.ppc.linear import fit_ridge
+from tailctl.learn.ridge import fit_ridge
 from tailctl.ppc.pipeline import Pipeline, PipelineError, load_models
 from tailctl.ppc.stream import StreamingSession
 

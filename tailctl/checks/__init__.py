@@ -2,5 +2,5 @@
 
 Each check runs on a `Bench`: the real buses, or the digital twin behind the mock buses
 (``--sim``, so CI proves the checks work and that seeded faults make them fail). The scripts
-in ``hil/`` are thin wrappers over `tailctl.commands.check`.
+in ``hil/`` are thin wrappers over `tailctl check <name>`.
 """

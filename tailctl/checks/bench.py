@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tailctl.config import Config, with_backend
+from tailctl.config import Config
 from tailctl.control.valves import ValveController
 from tailctl.hal.imu import WitMotionIMU, open_serial_imu
 from tailctl.hal.rig import BusSet, Hardware, open_on, real_bus_set
@@ -141,13 +141,6 @@ def swap_pairs(items: Sequence, pairs: Sequence[tuple[int, int]]) -> tuple:
     for a, b in pairs:
         out[a], out[b] = out[b], out[a]
     return tuple(out)
-
-
-def sim_bench(cfg: Config, faults: Sequence[str] = (), seed: int = 0) -> Bench:
-    """The twin behind the mock buses, with optional seeded faults (see `SIM_FAULTS`)."""
-    from tailctl.checks.twin_bench import TwinBench
-
-    return TwinBench(with_backend(cfg, "mock"), faults, seed)
 
 
 SIM_FAULTS = {

@@ -13,9 +13,9 @@ from typing import Any
 
 import numpy as np
 
+from tailctl.bench.loop import bench_loop
 from tailctl.checks.bench import Bench
 from tailctl.checks.report import CheckResult
-from tailctl.commands.daemon import bench_loop
 from tailctl.hal.rig import Hardware
 from tailctl.telemetry import logs
 

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from tailctl.checks.bench import SIM_FAULTS, Bench, replace_pins, swap_pairs
-from tailctl.config import Config, ConfigError
+from tailctl.config import Config, ConfigError, with_backend
 from tailctl.hal.imu import WitMotionIMU
 from tailctl.hal.mock import MockSerialIMU
 from tailctl.hal.rig import mock_bus_set, mock_buses
@@ -73,3 +73,8 @@ class TwinBench(Bench):
         port = MockSerialIMU(self.tip_attitude, self.cfg.imu.rate_hz, clock=lambda: self.twin.time)
         port.silent = self.imu_silent
         return WitMotionIMU(port)
+
+
+def sim_bench(cfg: Config, faults: Sequence[str] = (), seed: int = 0) -> Bench:
+    """The twin behind the mock buses, with optional seeded faults (see `SIM_FAULTS`)."""
+    return TwinBench(with_backend(cfg, "mock"), faults, seed)

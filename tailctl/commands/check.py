@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from pathlib import Path
 
-from tailctl.checks.bench import SIM_FAULTS, Bench, CheckAbort, real_bench, sim_bench
+from tailctl.checks.bench import SIM_FAULTS, Bench, CheckAbort, real_bench
 from tailctl.checks.report import CheckResult, save
 from tailctl.cli import EXIT_FAULT, EXIT_OK, config_from_args
 from tailctl.config import fingerprint
@@ -62,7 +61,12 @@ def _run(name: str, bench: Bench, args: argparse.Namespace) -> CheckResult:
 
 def _check(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
-    bench = sim_bench(cfg, args.sim_fault, args.seed) if args.sim else real_bench(cfg)
+    if args.sim:
+        from tailctl.checks.twin_bench import sim_bench
+
+        bench = sim_bench(cfg, args.sim_fault, args.seed)
+    else:
+        bench = real_bench(cfg)
     try:
         result = _run(args.check, bench, args)
     except CheckAbort as exc:
@@ -108,10 +112,3 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                 help="only these channels (repeatable; default all)",
             )
         c.set_defaults(func=_check)
-
-
-def main(check: str, argv: Sequence[str] | None = None) -> int:
-    """Entry point of the hil/ scripts: ``tailctl check <check> <argv>``."""
-    from tailctl.cli import main as cli_main
-
-    return cli_main(["check", check, *(sys.argv[1:] if argv is None else argv)])

@@ -22,10 +22,10 @@ from typing import Any
 import numpy as np
 
 from tailctl.cli import EXIT_FAULT, EXIT_OK, UsageError, config_from_args
-from tailctl.commands.pacing import hold_for, paced
 from tailctl.config import N_CHANNELS, Config
 from tailctl.net.client import TailClient
 from tailctl.net.keyfile import load_key
+from tailctl.net.pacing import hold_for, paced
 from tailctl.net.protocol import Command, Kind, max_count
 from tailctl.ppc import trajectories as tr
 

@@ -8,10 +8,8 @@ import json
 import sys
 from pathlib import Path
 
-from tailctl.cli import EXIT_FAULT, EXIT_OK, UsageError, config_from_args
-from tailctl.commands.daemon import bench_group
+from tailctl.cli import EXIT_FAULT, EXIT_OK, UsageError, bench_group, config_from_args
 from tailctl.config import with_backend
-from tailctl.ppc import evaluate, report
 from tailctl.ppc.models import ModelError, models_dir
 from tailctl.ppc.pipeline import MODES, PipelineError, load_models
 
@@ -34,6 +32,8 @@ def _speeds(text: str) -> tuple[float, ...]:
 
 
 def _eval(args: argparse.Namespace) -> int:
+    from tailctl.evaluation import evaluate, report
+
     directory = _models_path(args)
     models = load_models(directory)
     if "fk" not in models.nets:
@@ -73,7 +73,7 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from tailctl.ppc import demo
+    from tailctl.evaluation import demo, report
 
     directory = _models_path(args)
     cfg = config_from_args(args)
@@ -102,7 +102,7 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from tailctl.ppc.latency import bench
+    from tailctl.bench.ppc import bench
 
     cfg = config_from_args(args)
     try:
@@ -140,7 +140,7 @@ def _bench(args: argparse.Namespace) -> int:
 
 def _baseline(args: argparse.Namespace) -> int:
     from tailctl.learn.dataset import Dataset, DatasetError
-    from tailctl.ppc.linear import fit_dataset
+    from tailctl.learn.ridge import fit_dataset
 
     try:
         ds = Dataset.load(args.data)

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 
 from tailctl.cli import EXIT_FAULT, EXIT_OK, UsageError, config_from_args
-from tailctl.commands.pacing import paced
 from tailctl.hal.pressure import CalibrationError, ssc_kpa, write_offsets, zero_offsets
 from tailctl.hal.rig import open_hardware
+from tailctl.net.pacing import paced
 
 
 def _read(args: argparse.Namespace) -> int:

@@ -4,15 +4,19 @@ from __future__ import annotations
 
 import argparse
 import json
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from tailctl.cli import EXIT_OK, UsageError, config_from_args
-from tailctl.sim.params import Randomisation, TwinParams, randomised
+
+if TYPE_CHECKING:
+    from tailctl.sim.params import TwinParams
 
 
 def _params(args: argparse.Namespace) -> TwinParams:
+    from tailctl.sim.params import Randomisation, TwinParams, randomised
+
     if args.randomise:
         return randomised(TwinParams(), np.random.default_rng(args.seed), Randomisation())
     return TwinParams()

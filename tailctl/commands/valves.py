@@ -7,10 +7,10 @@ import sys
 import time
 
 from tailctl.cli import EXIT_FAULT, EXIT_OK, UsageError, config_from_args
-from tailctl.commands.pacing import hold_for
 from tailctl.config import N_CHANNELS
 from tailctl.hal.rig import open_hardware
 from tailctl.hal.valves import ValveState, guard_states
+from tailctl.net.pacing import hold_for
 
 GUARD_RATE_HZ = 50.0
 CLICK_S = 0.5

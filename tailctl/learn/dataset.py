@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from tailctl.learn import sync
-from tailctl.learn.metadata import IKP_LOOKAHEAD, pressure_names
+from tailctl.ppc.metadata import IKP_LOOKAHEAD, pressure_names
 from tailctl.telemetry.recorder import read_recording
 
 TIP_NAMES = ["y_mm", "z_mm"]

@@ -4,7 +4,7 @@ Both forms come from one wrapper whose state is an explicit input and output, so
 streaming graph is the sequence graph at T = 1. Export checks itself: onnxruntime must
 reproduce PyTorch to within 1e-5 (in units of each output's training std) for a streamed run
 of several ticks and for a whole sequence, or the export fails. The metadata format is
-`tailctl.learn.metadata`.
+`tailctl.ppc.metadata`.
 """
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ import torch
 from torch import nn
 
 from tailctl import __version__
-from tailctl.learn import metadata as md
 from tailctl.learn.nets import SeqNet
+from tailctl.ppc import metadata as md
 
 OPSET = 17
 VERIFY_TOL = 1e-5

@@ -20,9 +20,9 @@ import torch
 from tailctl.learn import dataset as dsmod
 from tailctl.learn import export as exmod
 from tailctl.learn import pcomp
-from tailctl.learn.metadata import rmse_keys
 from tailctl.learn.nets import TABLE_I, NetSpec, SeqNet, build
 from tailctl.learn.train import TrainConfig, fit, stream_rmse
+from tailctl.ppc.metadata import rmse_keys
 
 Log = Callable[[str], None]
 RECORDED_NETS = ("fk", "ik", "ikp", "ik_gru")

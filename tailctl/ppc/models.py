@@ -3,7 +3,7 @@
 A model that is missing, corrupt (checksum, unparsable graph) or does not match its
 `<name>.json` (input/output names, shapes, the normalisation baked into the graph) raises
 `ModelError` with the file and the reason, so the daemon can refuse TARGET mode and say why
-while PRESSURE mode keeps working. The metadata format is `tailctl.learn.metadata`.
+while PRESSURE mode keeps working. The metadata format is `tailctl.ppc.metadata`.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import onnx
 import onnxruntime as ort
 from onnx import numpy_helper
 
-from tailctl.learn.metadata import (
+from tailctl.ppc.metadata import (
     MetadataError,
     ModelMetadata,
     feature_names,
@@ -24,7 +24,7 @@ from tailctl.learn.metadata import (
 )
 
 #: The folder of shipped models in a source checkout or an installed wheel's data.
-SHIPPED_MODELS = Path(__file__).resolve().parents[2] / "models"
+SHIPPED_MODELS = Path(__file__).resolve().parents[1] / "models"
 
 
 class ModelError(Exception):

@@ -227,3 +227,11 @@ def pipeline_from_config(cfg: Config) -> Pipeline:
         cfg.limits.max_kpa,
         ahead_ticks=cfg.ppc.ahead_ticks,
     )
+
+
+def pipeline_or_reason(cfg: Config) -> tuple[Pipeline | None, str | None]:
+    """`pipeline_from_config`, or None and why not: the daemon runs PRESSURE mode either way."""
+    try:
+        return pipeline_from_config(cfg), None
+    except (PipelineError, ModelError, OSError) as exc:
+        return None, f"ppc unavailable: {exc}"

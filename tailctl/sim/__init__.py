@@ -31,17 +31,26 @@ dead time, supply pressure). Faults for HIL tests: ``plumbing`` (valve pair/sens
 chamber channel plumbing[k]) and ``leak_factor`` (per-chamber leak multiplier).
 """
 
-from tailctl.sim.clock import WallClockRunner
-from tailctl.sim.params import Randomisation, TwinParams, randomised
-from tailctl.sim.rig import SimRig
-from tailctl.sim.twin import TailTwin, TwinState
+from __future__ import annotations
 
-__all__ = [
-    "Randomisation",
-    "SimRig",
-    "TailTwin",
-    "TwinParams",
-    "TwinState",
-    "WallClockRunner",
-    "randomised",
-]
+import importlib
+from typing import Any
+
+# Loaded on first use, so `import tailctl.sim.params` needs neither mujoco nor numba.
+_EXPORTS = {
+    "Randomisation": "tailctl.sim.params",
+    "SimRig": "tailctl.sim.rig",
+    "TailTwin": "tailctl.sim.twin",
+    "TwinParams": "tailctl.sim.params",
+    "TwinState": "tailctl.sim.twin",
+    "WallClockRunner": "tailctl.sim.clock",
+    "randomised": "tailctl.sim.params",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'tailctl.sim' has no attribute {name!r}")
+    return getattr(importlib.import_module(_EXPORTS[name]), name)

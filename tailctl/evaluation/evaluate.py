@@ -23,7 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from tailctl.config import Config
-from tailctl.ppc import scoring, trajectories
+from tailctl.evaluation import scoring
+from tailctl.ppc import trajectories
 from tailctl.ppc.pipeline import Models, Pipeline
 from tailctl.ppc.stream import StreamingSession
 

@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from tailctl.ppc import scoring
-from tailctl.ppc.evaluate import NON_STATIC, QUASI_STATIC, SWEEPS, Run, hysteresis_pct
+from tailctl.evaluation import scoring
+from tailctl.evaluation.evaluate import NON_STATIC, QUASI_STATIC, SWEEPS, Run, hysteresis_pct
 
 #: The compensated modes whose gain over IK-only the report states.
 AIMED = ("ppc", "ppc-ahead", "ppc-ikp")

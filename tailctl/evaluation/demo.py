@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from tailctl.config import Config, with_backend
-from tailctl.ppc import evaluate, scoring
+from tailctl.evaluation import evaluate, scoring
 from tailctl.ppc.pipeline import open_pipeline
 
 SHAPES = ("circle", "hexagon", "square")
@@ -69,8 +69,8 @@ def _stream_shapes(
     errors: list[BaseException],
 ) -> None:
     """Client thread: RESUME, then every plan at the tick rate, one chunk per tick."""
-    from tailctl.commands.pacing import paced
     from tailctl.net.client import TailClient
+    from tailctl.net.pacing import paced
     from tailctl.net.protocol import Command
 
     try:

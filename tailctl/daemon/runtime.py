@@ -1,0 +1,236 @@
+"""The asyncio side of a running daemon: the UDP server, telemetry, recorder, signals, sd_notify
+and lifecycle. It reaches the tick only through `Inputs`, so the tick never waits for the
+network."""
+
+from __future__ import annotations
+
+import asyncio
+import gc
+import signal
+import sys
+from typing import Any
+
+import structlog
+
+from tailctl.config import Config, ConfigError, to_dict
+from tailctl.control.safety import State, Transition
+from tailctl.control.torso import TorsoCompensation
+from tailctl.daemon.inputs import SetpointPipeline, route
+from tailctl.daemon.loop import SWITCH_INTERVAL_S, DeadlineLoop
+from tailctl.daemon.tick import Daemon, TickRecord
+from tailctl.hal.rig import Hardware
+from tailctl.net.protocol import Message, Telemetry
+from tailctl.telemetry.publisher import TelemetryPublisher, age_ms, telemetry_flags
+from tailctl.telemetry.recorder import Recorder
+from tailctl.telemetry.sdnotify import Notifier
+
+log = structlog.get_logger("tailctl.daemon")
+
+
+class Runtime:
+    """asyncio side of a running daemon: network, telemetry, recorder, signals, systemd."""
+
+    def __init__(
+        self,
+        cfg: Config,
+        hardware: Hardware,
+        *,
+        pipeline: SetpointPipeline | None = None,
+        ppc_unavailable: str | None = None,
+        recorder: Recorder | None = None,
+        notifier: Notifier | None = None,
+    ) -> None:
+        from tailctl.net.server import NetServer
+
+        self.cfg = cfg
+        self.daemon = Daemon(
+            cfg,
+            hardware,
+            pipeline=pipeline,
+            on_tick=self._on_tick,
+            on_transition=self._on_transition,
+        )
+        if pipeline is None and ppc_unavailable:
+            self.daemon.inputs.ppc_unavailable = ppc_unavailable
+        self.recorder = recorder
+        self.notifier = notifier or Notifier()
+        self.torso = TorsoCompensation(cfg.mount, cfg.net.workspace_radius_mm)
+        self.server = NetServer(cfg, on_message=self._on_message, status=self.status)
+        self.publisher: TelemetryPublisher | None = None
+        self.loop_thread = DeadlineLoop(
+            self.daemon, on_overrun=self._on_overrun, on_exit=self._on_loop_exit
+        )
+        self._done: asyncio.Event | None = None
+        self._aio: asyncio.AbstractEventLoop | None = None
+        self.exit_reason = ""
+
+    # ---- tick thread callbacks (cheap, non-blocking)
+
+    def _on_tick(self, record: TickRecord) -> None:
+        daemon = self.daemon
+        if self.recorder is not None:
+            queue = daemon.inputs.mocap_queue
+            while queue:
+                at, yz = queue.popleft()
+                self.recorder.mocap_row(at, yz)
+            self.recorder.tick_row(
+                record.t,
+                record.tick,
+                record.kpa,
+                record.setpoints,
+                record.valves,
+                record.target,
+                int(record.state),
+                record.mocap,
+            )
+        if self.publisher is not None:
+            self.publisher.publish(self.telemetry(record))
+        if record.healthy:
+            self.notifier.healthy_tick(record.t)
+
+    def telemetry(self, record: TickRecord) -> Telemetry:
+        loop = self.daemon.loop
+        stale = record.state is State.HOLD and record.reason.startswith("targets stale")
+        return Telemetry(
+            tick=record.tick,
+            state=int(record.state),
+            flags=telemetry_flags(
+                stale, record.sensor_fault, record.bus_error, record.mode == "target"
+            ),
+            target_age_ms=age_ms(record.t, record.input_at),
+            valve_bits=record.valves,
+            measured_kpa=record.kpa,
+            setpoint_kpa=record.setpoints,
+            target=record.target,
+            estimate=record.estimate,
+            lateness_us=loop.last_lateness_s * 1e6,
+            overruns=loop.skipped,
+            net_drops=self.server.gate.total_dropped,
+            reason=record.reason,
+        )
+
+    def _on_transition(self, tr: Transition) -> None:
+        log.info("state", old=tr.old.name, new=tr.new.name, reason=tr.reason, t=round(tr.t, 4))
+        self.notifier.status(f"{tr.new.name}: {tr.reason}")
+
+    def _on_overrun(
+        self, missed: int, over_s: float, late_s: float, stages: tuple[float, ...]
+    ) -> None:
+        """What the tick was doing when it ran late (the stages' wall times)."""
+        read, decide, write, publish = (round(s * 1e6) for s in stages)
+        log.warning(
+            "tick.overrun",
+            skipped=missed,
+            over_us=round(over_s * 1e6),
+            started_late_us=round(late_s * 1e6),
+            read_us=read,
+            supervise_decide_us=decide,
+            write_us=write,
+            publish_us=publish,
+        )
+
+    def _on_loop_exit(self) -> None:
+        if self._aio is not None and self._done is not None:
+            self._aio.call_soon_threadsafe(self._done.set)
+
+    # ---- asyncio thread
+
+    def _on_message(self, msg: Message, source: tuple[str, int], now: float) -> None:
+        route(self.daemon.inputs, self.torso, msg, now)
+
+    def status(self) -> dict[str, Any]:
+        """Counters for STATUS replies and `tailctl status` (kept small: one datagram)."""
+        d = self.daemon
+        latest = d.latest
+        lat = d.loop.lateness_us()
+        out: dict[str, Any] = {
+            "state": d.supervisor.state.name,
+            "reason": d.supervisor.reason,
+            "mode": d.inputs.mode,
+            "ticks": d.ticks,
+            "rate_hz": self.cfg.control.rate_hz,
+            "overruns": d.loop.overruns,
+            "skipped": d.loop.skipped,
+            "lateness_us": {k: round(v, 1) for k, v in lat.items()},
+            "valve_switches": d.controller.switches.tolist(),
+            "refused": dict(d.inputs.refused),
+            "ppc": d.inputs.ppc_unavailable or "ready",
+            "trips": d.supervisor.trips,
+            "publish_errors": d.publish_errors,
+            "sched": self.loop_thread.sched,
+            "transitions": [
+                {"t": round(tr.t, 3), "to": tr.new.name, "reason": tr.reason[:80]}
+                for tr in list(d.supervisor.transitions)[-4:]
+            ],
+        }
+        if latest is not None:
+            out["kpa"] = [round(float(v), 2) for v in latest.kpa]
+            out["valves"] = latest.valves
+        if self.publisher is not None:
+            out["telemetry"] = {"sent": self.publisher.sent, "dropped": self.publisher.dropped}
+        if self.recorder is not None:
+            out["recorder"] = {
+                "path": str(self.recorder.path),
+                "chunks": self.recorder.chunks_written,
+                "error": None if self.recorder.error is None else str(self.recorder.error),
+            }
+        return out
+
+    async def run(self) -> int:
+        """Serve until SIGTERM/SIGINT (exit 0) or a failed tick loop (exit 1)."""
+        self._aio = asyncio.get_running_loop()
+        self._done = asyncio.Event()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            self._aio.add_signal_handler(sig, self.daemon.inputs.request_stop, sig.name)
+        try:
+            await self.server.start()
+        except OSError as exc:
+            net = self.cfg.net
+            raise ConfigError(
+                "net.port", f"cannot listen on {net.bind}:{net.port}: {exc.strerror or exc}"
+            ) from exc
+        self.publisher = TelemetryPublisher(
+            self.cfg.net.telemetry, self.server.key, extra=self.server.subscribers
+        )
+        log.info(
+            "daemon.start",
+            rate_hz=self.cfg.control.rate_hz,
+            backend=self.cfg.hardware.backend,
+            ppc=self.daemon.inputs.ppc_unavailable or "ready",
+            recording=None if self.recorder is None else str(self.recorder.path),
+        )
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
+        gc.collect()
+        gc.freeze()
+        self.loop_thread.start()
+        try:
+            await self._done.wait()
+        finally:
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                self._aio.remove_signal_handler(sig)
+            self.loop_thread.join()
+            self.server.close()
+            self.publisher.close()
+            gc.unfreeze()
+        error = self.loop_thread.error
+        if error is not None:
+            log.error("daemon.failed", error=f"{type(error).__name__}: {error}")
+            self.notifier.stopping(f"tick loop failed: {error}")
+            return 1
+        self.exit_reason = self.daemon.supervisor.reason
+        self.notifier.stopping(self.exit_reason)
+        log.info(
+            "daemon.stop",
+            reason=self.exit_reason,
+            ticks=self.daemon.ticks,
+            valves=self.daemon.hw.valves.bits,
+        )
+        return 0
+
+
+def recording_header(cfg: Config) -> dict[str, Any]:
+    return {
+        "config": to_dict(cfg),
+        "states": {s.name: int(s) for s in State},
+        "rate_hz": cfg.control.rate_hz,
+    }
