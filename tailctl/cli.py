@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import os
 import sys
 from collections.abc import Sequence
@@ -58,6 +59,16 @@ def missing_extra(exc: ModuleNotFoundError) -> str | None:
     return next((extra for extra, names in EXTRAS.items() if top in names), None)
 
 
+def needs_extra(parser: argparse.ArgumentParser, *extras: str) -> None:
+    """Mark a verb that cannot start without these extras; `main` checks before it runs."""
+    parser.set_defaults(extras=extras)
+
+
+def _extra_line(verb: str, extra: str, module: str) -> str:
+    install = f"pip install 'tailctl[{extra}]'"
+    return f"tailctl {verb}: needs the '{extra}' extra: {install} (missing {module})"
+
+
 def bench_group(sub: Any) -> Any:
     """The ``bench`` verb's sub-commands group, created by whichever module registers first."""
     parser = sub.choices.get("bench")
@@ -101,6 +112,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    for extra in getattr(args, "extras", ()):
+        missing = [m for m in EXTRAS[extra] if importlib.util.find_spec(m) is None]
+        if missing:
+            print(_extra_line(args.verb, extra, ", ".join(missing)), file=sys.stderr)
+            return EXIT_USAGE
     try:
         return int(args.func(args))
     except ConfigError as exc:
@@ -116,11 +132,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         extra = missing_extra(exc)
         if extra is None:
             raise
-        print(
-            f"tailctl {args.verb}: needs the '{extra}' extra: pip install 'tailctl[{extra}]'"
-            f" (missing {exc.name})",
-            file=sys.stderr,
-        )
+        print(_extra_line(args.verb, extra, str(exc.name)), file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("tailctl: interrupted", file=sys.stderr)

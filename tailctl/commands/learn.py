@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from tailctl.cli import EXIT_FAULT, EXIT_OK, UsageError, config_from_args
+from tailctl.cli import EXIT_FAULT, EXIT_OK, UsageError, config_from_args, needs_extra
 
 if TYPE_CHECKING:  # torch-importing modules: only inside the handlers at run time
     from tailctl.learn.nets import NetSpec
@@ -315,6 +315,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     tr.add_argument("--traj-ticks", type=int, default=960, help="P-comp trajectory length")
     tr.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     tr.set_defaults(func=_train)
+    needs_extra(tr, "train")
 
     ex = sub.add_parser(
         "export",
@@ -325,3 +326,4 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     ex.add_argument("--run", default="runs/latest")
     ex.add_argument("--out", default="models")
     ex.set_defaults(func=_export)
+    needs_extra(ex, "train")

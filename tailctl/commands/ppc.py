@@ -8,7 +8,14 @@ import json
 import sys
 from pathlib import Path
 
-from tailctl.cli import EXIT_FAULT, EXIT_OK, UsageError, bench_group, config_from_args
+from tailctl.cli import (
+    EXIT_FAULT,
+    EXIT_OK,
+    UsageError,
+    bench_group,
+    config_from_args,
+    needs_extra,
+)
 from tailctl.config import with_backend
 from tailctl.ppc.models import ModelError, models_dir
 from tailctl.ppc.pipeline import MODES, PipelineError, load_models
@@ -191,6 +198,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         "--loops", type=int, default=3, help="loops per shape; the first is a warm-up (default 3)"
     )
     ev.set_defaults(func=_eval)
+    needs_extra(ev, "sim")  # the report's plots, and the twin for --sim
 
     dm = sub.add_parser(
         "demo",
@@ -207,6 +215,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     dm.add_argument("--port", type=int, help="UDP port (default: a free one)")
     dm.add_argument("--out", default="demo-report", metavar="DIR", help="where plots go")
     dm.set_defaults(func=_demo)
+    needs_extra(dm, "sim")
 
     bl = sub.add_parser(
         "baseline",

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from tailctl.cli import EXIT_OK, UsageError, config_from_args
+from tailctl.cli import EXIT_OK, UsageError, config_from_args, needs_extra
 
 if TYPE_CHECKING:
     from tailctl.sim.params import TwinParams
@@ -164,6 +164,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     )
     twin.add_argument("--json", action="store_true", help="print the figures as one JSON object")
     p = sub.add_parser("sim", help="characterise the digital twin (needs the sim extra)")
+    needs_extra(p, "sim")
     verbs = p.add_subparsers(dest="sim_verb", metavar="VERB", required=True)
 
     s = verbs.add_parser("step", parents=[twin], help="one channel's inflate step response")

@@ -32,7 +32,6 @@ from tailctl.daemon import Daemon, LockStep, Runtime, TickRecord, recording_head
 from tailctl.hal.rig import open_hardware
 from tailctl.learn.protocol import Schedule
 from tailctl.sim.params import Randomisation, TwinParams, randomised
-from tailctl.sim.rig import SimRig
 from tailctl.telemetry.recorder import Recorder
 
 Progress = Callable[[int, int], None]
@@ -73,6 +72,8 @@ def record_set_sim(
         "mocap_latency_s": params.mocap_latency_s,
         "twin_params": dataclasses.asdict(params),
     }
+    from tailctl.sim.rig import SimRig  # the sim extra: only the twin needs it
+
     with SimRig(cfg, params=params, seed=seed) as rig:
         recorder = Recorder(
             partial, header=header, chunk_s=cfg.recorder.chunk_s, rate_hz=cfg.control.rate_hz
