@@ -3,9 +3,10 @@
 
 Tick lateness, I²C/SPI transfer times, CPU, and a warning when I²C runs below 400 kHz.
 
-Run on the Pi with the tail connected: `python3 hil/05_timing.py`; add `--sim` to run it
-on the digital twin, `--help` for the options. Prints PASS/FAIL with its figures and writes
-JSON + Markdown results to hil-results/.
+Run on the Pi with the tail connected, with the Python of tailctl's venv:
+`/opt/tailctl/venv/bin/python hil/05_timing.py`; add `--sim` to run it on the digital twin,
+`--help` for the options. Prints PASS/FAIL with its figures and writes JSON + Markdown results
+to hil-results/.
 """
 
 import sys
