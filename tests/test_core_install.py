@@ -94,6 +94,18 @@ class RunningDaemon:
             time.sleep(0.05)
         raise AssertionError(f"the daemon never listened; stderr: {''.join(self.lines[-20:])}")
 
+    def status(self, argv: list[str]) -> dict:
+        """`tailctl status --json` run with ``argv`` (which install's CLI) against this daemon."""
+        port = str(self.port())
+        done = subprocess.run(
+            [*argv, "status", "--json", "--port", port, "-c", str(self.config)],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+        assert done.returncode == 0, done.stderr
+        return json.loads(done.stdout)
+
     def stop(self) -> int:
         self.proc.send_signal(signal.SIGTERM)
         code = self.proc.wait(timeout=15)
@@ -110,21 +122,7 @@ def test_core_daemon_starts_answers_status_and_exits_0_on_sigterm(
 ) -> None:
     daemon = RunningDaemon([str(core / "tailctl")], tmp_path)
     try:
-        port = daemon.port()
-        status = _run(
-            [
-                str(core / "tailctl"),
-                "status",
-                "--json",
-                "--port",
-                str(port),
-                "-c",
-                str(daemon.config),
-            ],
-            tmp_path,
-        )
-        assert status.returncode == 0, status.stderr
-        reply = json.loads(status.stdout)
+        reply = daemon.status([str(core / "tailctl")])
         assert reply["state"] == "IDLE"
         assert reply["ppc"] == "ready", reply["ppc"]  # the shipped models, as package data
         assert reply["ticks"] > 0
@@ -139,20 +137,7 @@ def test_core_missing_models_are_a_clear_reason_not_a_crash(core: Path, tmp_path
     missing = tmp_path / "no-models"
     daemon = RunningDaemon([str(core / "tailctl")], tmp_path, {"ppc": {"models_dir": str(missing)}})
     try:
-        port = daemon.port()
-        status = _run(
-            [
-                str(core / "tailctl"),
-                "status",
-                "--json",
-                "--port",
-                str(port),
-                "-c",
-                str(daemon.config),
-            ],
-            tmp_path,
-        )
-        reason = json.loads(status.stdout)["ppc"]
+        reason = daemon.status([str(core / "tailctl")])["ppc"]
         assert reason.startswith("ppc unavailable") and str(missing) in reason
     finally:
         assert daemon.stop() == 0
@@ -231,22 +216,7 @@ def test_full_install_daemon_never_imports_an_extra(tmp_path: Path) -> None:
     """With every extra installed, the daemon's process still loads none of them."""
     daemon = RunningDaemon([sys.executable, "-X", "importtime", "-m", "tailctl"], tmp_path)
     try:
-        port = daemon.port()
-        status = _run(
-            [
-                sys.executable,
-                "-m",
-                "tailctl",
-                "status",
-                "--json",
-                "--port",
-                str(port),
-                "-c",
-                str(daemon.config),
-            ],
-            tmp_path,
-        )
-        assert json.loads(status.stdout)["ppc"] == "ready"
+        assert daemon.status([sys.executable, "-m", "tailctl"])["ppc"] == "ready"
     finally:
         assert daemon.stop() == 0
     imported = {
