@@ -217,11 +217,17 @@ class MountConfig:
 class PPCConfig:
     models_dir: str | None = None
     mode: str = choice(
-        "ik-only", "ppc", "ppc-ahead", "ppc-ikp", "linear", "linear-ahead", default="ppc"
+        "ik-only", "ppc", "ppc-ahead", "ppc-ikp", "linear", "linear-ahead", default="ppc-ahead"
     )
     # ppc-ahead: the whole PPC aims at the target this many ticks on, to make up for the lag
     # from set-point to chamber pressure that the nets (trained on measured pressure) omit.
     ahead_ticks: int = span(1, 100, "ticks", default=8)
+    # Task-space feedback (tailctl.ppc.feedback): the chain is identified online from the tip,
+    # mocap while it is fresh (auto, mocap) or the FK estimate of the measured pressures.
+    feedback: str = choice("auto", "off", "estimate", "mocap", default="auto")
+    mocap_latency_ms: float = span(0.0, 500.0, "ms", default=10.0)
+    mocap_timeout_ms: float = span(20.0, 5_000.0, "ms", default=100.0)
+    feedback_max_mm: float = span(0.0, 100.0, "mm", default=40.0)
 
 
 @dataclass(frozen=True)

@@ -58,7 +58,11 @@ def test_bad_model_at_start_refuses_target_mode_and_pressure_still_works(
     cfg = _cfg(d)
     pipeline, why_not = pipeline_or_reason(cfg)  # what `tailctl run` does at start
     assert pipeline is None
-    assert why_not is not None and "mode ppc unavailable" in why_not and expected in why_not
+    assert (
+        why_not is not None
+        and f"mode {cfg.ppc.mode} unavailable" in why_not
+        and expected in why_not
+    )
     with SimRig(cfg) as rig:
         daemon = Daemon(rig.cfg, rig.hardware, pipeline=None)
         daemon.inputs.ppc_unavailable = why_not

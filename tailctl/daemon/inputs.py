@@ -23,7 +23,9 @@ class SetpointPipeline(Protocol):
     ``step(tick, target, ahead)`` returns an object whose ``p_cp`` are the set-points kPa[10]
     for ``tick`` (the daemon clamps them again); ``ahead`` is the target ``lookahead`` ticks
     on. ``reset()`` runs when RUN is entered, so streaming state does not span a pause.
-    ``estimate(kpa)`` is the FK end-point estimate (y, z) mm from measured pressures.
+    ``estimate(kpa)`` is the FK end-point estimate (y, z) mm from measured pressures;
+    ``observe(tick, estimate, mocap)`` hands the task-space feedback the tip of that tick and a
+    new mocap frame as ``(yz, capture tick)``; ``feedback_source`` says which one is in effect.
     """
 
     @property
@@ -34,6 +36,13 @@ class SetpointPipeline(Protocol):
     def reset(self) -> None: ...
 
     def estimate(self, measured_kpa: np.ndarray) -> np.ndarray: ...
+
+    def observe(
+        self, tick: int, estimate: np.ndarray, mocap: tuple[np.ndarray, int] | None
+    ) -> None: ...
+
+    @property
+    def feedback_source(self) -> str: ...
 
 
 @dataclass(frozen=True)

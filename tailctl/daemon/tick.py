@@ -85,6 +85,8 @@ class Daemon:
         self.targets = TargetBuffer(width=2, history=cfg.net.history_samples)
         self._taken: dict[str, Chunk | None] = {"pressure": None, "target": None}
         self._applied: Chunk | None = None
+        self._mocap_used: float | None = None  # arrival of the last frame handed to feedback
+        self._mocap_latency_s = cfg.ppc.mocap_latency_ms / 1000.0
 
     def start(self, now: float) -> None:
         """INIT → IDLE. `open_hardware` has already written "all valves off" first."""
@@ -132,7 +134,7 @@ class Daemon:
         healthy = write_ok and read_error is None
         if healthy:
             sup.bus_ok()
-        estimate = self._estimate(reading)  # telemetry only: after the write
+        estimate = self._estimate(reading, now)  # after the write: it never delays it
 
         self.ticks += 1
         record = TickRecord(
@@ -228,14 +230,27 @@ class Daemon:
         self.target = (float(target[0]), float(target[1]))
         self._applied = None
 
-    def _estimate(self, reading: Any) -> tuple[float, float]:
+    def _estimate(self, reading: Any, now: float) -> tuple[float, float]:
+        """The FK end-point estimate, handed with any new mocap frame to the feedback."""
         if self.pipeline is None or reading is None:
             return NO_POINT
         try:
-            y, z = self.pipeline.estimate(reading.kpa)
-        except Exception:  # only telemetry depends on it
+            estimate = self.pipeline.estimate(reading.kpa)
+            if self.inputs.mode == "target" and self.supervisor.state is State.RUN:
+                self.pipeline.observe(self.ticks, estimate, self._new_mocap(now))
+        except Exception:  # the set-points of this tick are written; the next aims go on
             return NO_POINT
-        return (float(y), float(z))
+        return (float(estimate[0]), float(estimate[1]))
+
+    def _new_mocap(self, now: float) -> tuple[np.ndarray, int] | None:
+        """The newest mocap frame if it arrived since the last tick, with its capture tick."""
+        slot = self.inputs.mocap
+        if slot is None or slot[1] == self._mocap_used:
+            return None
+        (yz, arrival) = slot
+        self._mocap_used = arrival
+        ago = round((now - arrival + self._mocap_latency_s) / self.period)
+        return np.asarray(yz, dtype=np.float64), self.ticks - max(ago, 0)
 
     def _write(self, now: float, states: list) -> bool:
         """Write the valve states; an expander whose word did not change gets it again, so a

@@ -17,16 +17,21 @@ loop, all scored. Reciprocating sweeps give the hysteresis rate (paper §IV.E).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from tailctl.config import Config
 from tailctl.evaluation import scoring
 from tailctl.ppc import trajectories
-from tailctl.ppc.pipeline import Models, Pipeline
+from tailctl.ppc.pipeline import Models, Pipeline, feedback_from_config
 from tailctl.ppc.stream import StreamingSession
+
+if TYPE_CHECKING:
+    from tailctl.sim.params import TwinParams
 
 SETTLE_S = 2.0
 #: Targets sent ahead of the current tick in every TARGET chunk (covers IKP's 10).
@@ -59,6 +64,8 @@ class Run:
     ik: str
     target: np.ndarray  # scored part, (m, 2)
     achieved: np.ndarray
+    feedback: str = "off"  # what the aims were corrected from: off | estimate | mocap
+    tail: str = "default"  # the twin's parameters: default | held-out
 
     def row(self) -> dict[str, object]:
         ry, rz = scoring.rmse_yz(self.target, self.achieved)
@@ -71,6 +78,8 @@ class Run:
             "rmse_z_mm": round(rz, 3),
             "nrmse_pct": round(scoring.nrmse_pct(ry, rz), 3),
             "ik": self.ik,
+            "feedback": self.feedback,
+            "tail": self.tail,
         }
 
 
@@ -105,9 +114,21 @@ def plan(case: Case) -> Plan:
     return Plan(np.concatenate((settle, loops)), slice(start, len(settle) + len(loops)))
 
 
-def _pipeline(models: Models, mode: str, ik: str, cfg: Config) -> Pipeline:
+def _pipeline(models: Models, mode: str, ik: str, cfg: Config, feedback: str = "off") -> Pipeline:
+    """The mode's pipeline; ``feedback`` estimate or mocap runs ``ppc.feedback: auto`` (the
+    run decides whether a camera is there)."""
+    setting = "off" if feedback == "off" else "auto"
+    fb = feedback_from_config(
+        dataclasses.replace(cfg, ppc=dataclasses.replace(cfg.ppc, feedback=setting))
+    )
     return Pipeline(
-        models, mode, cfg.limits.min_kpa, cfg.limits.max_kpa, ik=ik, ahead_ticks=cfg.ppc.ahead_ticks
+        models,
+        mode,
+        cfg.limits.min_kpa,
+        cfg.limits.max_kpa,
+        ik=ik,
+        ahead_ticks=cfg.ppc.ahead_ticks,
+        feedback=fb,
     )
 
 
@@ -142,26 +163,41 @@ def fk_sim(models: Models, case: Case, mode: str, ik: str = "ik", ppc: Config | 
 
 
 def closed_loop(
-    cfg: Config, models: Models, case: Case, mode: str, ik: str = "ik", seed: int = 0
+    cfg: Config,
+    models: Models,
+    case: Case,
+    mode: str,
+    ik: str = "ik",
+    seed: int = 0,
+    feedback: str = "off",
+    tail: str = "default",
 ) -> Run:
     """Run the daemon in lock-step against a fresh twin, a TARGET chunk every tick.
 
     The chunks carry the next `CHUNK` targets, as a client streaming the trajectory would;
-    the achieved point of tick i is the twin's tip when tick i starts.
+    the achieved point of tick i is the twin's tip when tick i starts. ``feedback``: off (open
+    loop), estimate (no camera: the FK estimate), mocap (the twin's emulated camera sends
+    frames, 120 Hz, 10 ms late, as MOCAP datagrams would). ``tail``: the default twin or
+    `HELD_OUT`, whose parameters no training set had.
     """
     from tailctl.control.safety import Command, State
     from tailctl.daemon import Daemon, LockStep
     from tailctl.sim import SimRig
 
-    pipeline = _pipeline(models, mode, ik, cfg)
+    pipeline = _pipeline(models, mode, ik, cfg, feedback)
     p = plan(case)
     padded = np.concatenate((p.targets, np.repeat(p.targets[-1:], CHUNK, axis=0)))
     if pipeline.lookahead >= CHUNK:
         raise ValueError(f"look-ahead {pipeline.lookahead} needs chunks longer than {CHUNK}")
     achieved = np.empty_like(p.targets)
-    with SimRig(cfg, seed=seed) as rig:
+    with SimRig(cfg, params=twin_params(tail), seed=seed) as rig:
         daemon = Daemon(rig.cfg, rig.hardware, pipeline=pipeline)
         steps = LockStep(daemon, rig.twin.step)
+        if feedback == "mocap":
+            inputs, late = daemon.inputs, rig.twin.params.mocap_latency_s
+            # Stamped when the frame would arrive (capture + the camera's latency), as the
+            # daemon stamps a MOCAP datagram: not at the start of the lock-step interval.
+            rig.twin.on_mocap(lambda t, y, z: inputs.put_mocap((y, z), t + late))
         daemon.inputs.put_command(Command.RESUME, steps.now)
         for i in range(len(p.targets)):
             achieved[i] = rig.twin.tip_mm
@@ -171,9 +207,34 @@ def closed_loop(
                 raise RuntimeError(
                     f"daemon left RUN at tick {i}: {record.state.name} ({record.reason})"
                 )
+    used = pipeline.feedback_source
+    if feedback != "off" and used != feedback:
+        raise RuntimeError(f"asked for {feedback} feedback, the daemon ended on {used}")
     return Run(
-        "closed_loop", case, mode, _ik_label(mode, ik), p.targets[p.scored], achieved[p.scored]
+        "closed_loop",
+        case,
+        mode,
+        _ik_label(mode, ik),
+        p.targets[p.scored],
+        achieved[p.scored],
+        feedback,
+        tail,
     )
+
+
+#: A twin tail none of the training sets had: randomised from a seed the recordings never use.
+HELD_OUT_SEED = 20_261_216
+
+
+def twin_params(tail: str) -> TwinParams:
+    """The default twin, or the held-out one."""
+    from tailctl.sim.params import Randomisation, TwinParams, randomised
+
+    if tail == "default":
+        return TwinParams()
+    if tail == "held-out":
+        return randomised(TwinParams(), np.random.default_rng(HELD_OUT_SEED), Randomisation())
+    raise ValueError(f"unknown tail {tail!r}: default or held-out")
 
 
 # ------------------------------------------------------------------------------- suite
@@ -184,24 +245,50 @@ QUASI_STATIC = ("hexagon-qs", "square-qs")
 MODES = ("ik-only", "ppc", "ppc-ahead", "ppc-ikp", "linear", "linear-ahead")
 
 
-def suite(speeds: tuple[float, ...] = SPEEDS, loops: int = 3) -> Iterator[tuple[Case, str, str]]:
-    """(case, mode, ik) for the whole evaluation, in report order."""
+@dataclass(frozen=True)
+class Item:
+    """One run of the evaluation: a case, a mode and its IK, the feedback, the tail."""
+
+    case: Case
+    mode: str
+    ik: str = "ik"
+    feedback: str = "off"
+    tail: str = "default"
+
+
+def suite(
+    speeds: tuple[float, ...] = SPEEDS, loops: int = 3, default_mode: str = "ppc-ahead"
+) -> Iterator[Item]:
+    """The whole evaluation, in report order: every mode open loop (the paper's Table III and
+    the baselines), then the default mode with feedback from the FK estimate and from mocap,
+    on the default twin and on a held-out tail."""
     for shape in NON_STATIC:
         for speed in speeds:
             case = Case(shape, speed, loops)
             for mode in MODES:
-                yield case, mode, "ik"
-            yield case, "ik-only", "ik_gru"
-    for shape in QUASI_STATIC:
+                yield Item(case, mode)
+            yield Item(case, "ik-only", "ik_gru")
+    qs = [Case(shape, trajectories.QUASI_STATIC_SPEED_MM_S, 1) for shape in QUASI_STATIC]
+    for case in qs:
         for mode in ("ik-only", "ppc", "ppc-ahead"):
-            yield Case(shape, trajectories.QUASI_STATIC_SPEED_MM_S, 1), mode, "ik"
+            yield Item(case, mode)
     for shape in SWEEPS:
         for mode in ("ik-only", "ppc", "ppc-ahead"):
-            yield (
-                Case(shape, 2 * (SWEEPS[shape][2] - SWEEPS[shape][1]) / SWEEP_PERIOD_S, loops),
-                mode,
-                "ik",
+            yield Item(
+                Case(shape, 2 * (SWEEPS[shape][2] - SWEEPS[shape][1]) / SWEEP_PERIOD_S, loops), mode
             )
+    shaped = [Case(shape, speed, loops) for shape in NON_STATIC for speed in speeds] + qs
+    for tail in TAILS:
+        for case in shaped:
+            for feedback in FEEDBACK:
+                if tail == "default" and feedback == "off":
+                    continue  # already above
+                yield Item(case, default_mode, feedback=feedback, tail=tail)
+
+
+#: Closed-loop feedback variants and twin tails of the evaluation.
+FEEDBACK = ("off", "estimate", "mocap")
+TAILS = ("default", "held-out")
 
 
 def run_suite(
@@ -211,17 +298,31 @@ def run_suite(
     loops: int = 3,
     progress: Callable[[Run], None] | None = None,
 ) -> list[Run]:
-    """FK-sim for every case; closed loop too when ``cfg`` is given (``--sim``).
+    """FK-sim for every open-loop case on the default tail; closed loop for every item too
+    when ``cfg`` is given (``--sim``).
 
-    Cases whose models are not in ``models`` (no GRU variant, no linear map) are left out.
+    Items whose models are not in ``models`` (no GRU variant, no linear map) are left out.
     """
     runs: list[Run] = []
-    for case, mode, ik in suite(speeds, loops):
-        if models.why_not(mode, ik) is not None:
+    default_mode = (cfg or Config()).ppc.mode
+    for item in suite(speeds, loops, default_mode):
+        if models.why_not(item.mode, item.ik) is not None:
             continue
-        here = [fk_sim(models, case, mode, ik, cfg)]
+        here = []
+        if item.feedback == "off" and item.tail == "default":
+            here.append(fk_sim(models, item.case, item.mode, item.ik, cfg))
         if cfg is not None:
-            here.append(closed_loop(cfg, models, case, mode, ik))
+            here.append(
+                closed_loop(
+                    cfg,
+                    models,
+                    item.case,
+                    item.mode,
+                    item.ik,
+                    feedback=item.feedback,
+                    tail=item.tail,
+                )
+            )
         for run in here:
             runs.append(run)
             if progress is not None:

@@ -17,7 +17,8 @@ passed to `step` are not consecutive (a gap in targets): a state built on a diff
 trajectory would otherwise steer the first ticks after the gap.
 
 `estimate` runs a separate FK stream on the measured pressures: a live end-point estimate
-(a proprioceptive "virtual mocap") for telemetry.
+(a proprioceptive "virtual mocap"). With a `TipFeedback`, every aim is corrected by the online
+model of the chain, and `observe` / `mocap` feed it the tip (`tailctl.ppc.feedback`).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import numpy as np
 
 from tailctl.config import Config
 from tailctl.ppc.chain import Chain, FusedChain, SeparateChain, TickOutput
+from tailctl.ppc.feedback import FeedbackTuning, TipFeedback
 from tailctl.ppc.linear import LinearMap, LinearMapError
 from tailctl.ppc.models import LoadedNet, ModelError, load_net, models_dir
 from tailctl.ppc.stream import StreamingSession
@@ -107,9 +109,11 @@ class Pipeline:
         fused: bool = True,
         ik: str = "ik",
         ahead_ticks: int = 8,
+        feedback: TipFeedback | None = None,
     ) -> None:
         self.models = models
         self.ahead_ticks = ahead_ticks
+        self.feedback = feedback
         self.min_kpa, self.max_kpa = float(min_kpa), float(max_kpa)
         self.fused = fused
         self.ik = ik
@@ -168,7 +172,14 @@ class Pipeline:
             chain.reset()
         if self._estimator is not None:
             self._estimator.reset()
+        if self.feedback is not None:
+            self.feedback.reset()
         self._last_tick = None
+
+    @property
+    def feedback_source(self) -> str:
+        """What the aims are corrected from now: off, estimate or mocap."""
+        return "off" if self.feedback is None else self.feedback.source
 
     def step(self, tick: int, target: np.ndarray, ahead: np.ndarray) -> TickOutput:
         """Set-points for ``tick``; ``ahead`` is the target for ``tick + lookahead``."""
@@ -180,6 +191,15 @@ class Pipeline:
         if self._last_tick is not None and tick != self._last_tick + 1:
             self.reset()
         self._last_tick = tick
+        fb, aim_tick = self.feedback, 0
+        if fb is not None:
+            # The aim is the target the tip should reach when these set-points have acted:
+            # the look-ahead target, or (no look-ahead) the target now, reached a lag later.
+            k = self.lookahead
+            aim_tick = tick + (k or fb.tuning.lag_ticks)
+            aimed = ahead if k else target
+            shift = fb.aim(aim_tick, aimed) - aimed
+            target, ahead = target + shift, ahead + shift
         if self._mode.startswith("linear"):
             assert self.models.linear is not None
             src = ahead if self._mode == "linear-ahead" else target
@@ -192,6 +212,8 @@ class Pipeline:
             out = self._chains[self._mode].step(target, ik_in)
         if not np.isfinite(out.p_cp).all():
             raise PipelineError(f"mode {self._mode}: non-finite set-point at tick {tick}")
+        if fb is not None and (out.p_cp.min() <= self.min_kpa or out.p_cp.max() >= self.max_kpa):
+            fb.clipped(aim_tick)
         return out
 
     def estimate(self, measured_kpa: np.ndarray) -> np.ndarray:
@@ -201,6 +223,17 @@ class Pipeline:
         (y,) = self._estimator.step({"x": np.asarray(measured_kpa, np.float32).reshape(1, 1, -1)})
         return y.reshape(-1).astype(np.float64)
 
+    def observe(
+        self, tick: int, estimate: np.ndarray, mocap: tuple[np.ndarray, int] | None
+    ) -> None:
+        """The tip at ``tick``: the FK estimate, and a new mocap frame with the tick it was
+        captured at (None when no new frame arrived)."""
+        if self.feedback is None:
+            return
+        self.feedback.observe(tick, estimate)
+        if mocap is not None:
+            self.feedback.mocap(mocap[1], mocap[0], tick)
+
 
 def open_pipeline(
     directory: str | Path,
@@ -209,10 +242,31 @@ def open_pipeline(
     max_kpa: float,
     fused: bool = True,
     ahead_ticks: int = 8,
+    feedback: TipFeedback | None = None,
 ) -> Pipeline:
     """Load a models folder and start in ``mode``: `PipelineError` naming what is wrong."""
     return Pipeline(
-        load_models(directory), mode, min_kpa, max_kpa, fused=fused, ahead_ticks=ahead_ticks
+        load_models(directory),
+        mode,
+        min_kpa,
+        max_kpa,
+        fused=fused,
+        ahead_ticks=ahead_ticks,
+        feedback=feedback,
+    )
+
+
+def feedback_from_config(cfg: Config) -> TipFeedback | None:
+    """``ppc.feedback`` (None when off), aimed with the look-ahead of ``ppc.ahead_ticks``."""
+    ppc = cfg.ppc
+    if ppc.feedback == "off":
+        return None
+    period = 1.0 / cfg.control.rate_hz
+    return TipFeedback(
+        ppc.feedback,
+        FeedbackTuning(lag_ticks=ppc.ahead_ticks, max_mm=ppc.feedback_max_mm),
+        mocap_timeout_ticks=max(1, round(ppc.mocap_timeout_ms / 1000.0 / period)),
+        period_s=period,
     )
 
 
@@ -226,6 +280,7 @@ def pipeline_from_config(cfg: Config) -> Pipeline:
         cfg.limits.min_kpa,
         cfg.limits.max_kpa,
         ahead_ticks=cfg.ppc.ahead_ticks,
+        feedback=feedback_from_config(cfg),
     )
 
 

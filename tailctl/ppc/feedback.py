@@ -1,0 +1,209 @@
+"""Task-space feedback: the PPC looks at where the tip is.
+
+The nets are an open-loop chain: whatever they get wrong about this tail (model error, the
+bang-bang controller's damping of the pressure swing, a lag that differs from the aimed
+look-ahead, drift) passes straight into the trajectory. Measured on the twin, the achieved
+path of the open-loop PPC is close to an affine image of the target — shrunk by 10–20 %,
+turned by the residual lag, offset by a few mm — and an affine fit of it leaves 1–2 mm. So
+the feedback identifies the whole chain online as
+
+    y_j ≈ A c_j + B Ṫ_j + b
+
+(``c_j`` the corrected target the PPC aimed at tick ``j``, ``Ṫ_j`` the target's velocity then,
+``y_j`` the tip at tick ``j``) and inverts it for the next aims: ``c = A⁻¹ (T − B Ṫ − b)``.
+That is feedforward through an identified model, not a high-gain loop, so it is not limited
+by the loop's lag (≈ 10 ticks), and the parameters move slowly (a Kalman filter on a random
+walk, pulled back towards the identity so unexcited directions cannot wander).
+
+``y`` is the mocap tip while it is fresh (a lab's camera), otherwise the FK estimate from the
+measured pressures (on the quadruped). The estimate cannot see the nets' own model error, so
+while mocap runs the difference mocap − estimate is tracked, and the estimate is corrected by
+it after mocap drops out: the hand-over keeps what mocap taught instead of jumping.
+
+Pure numpy, a few small matrix products a tick; the daemon's limits still clamp every
+set-point, and the correction itself is bounded (`FeedbackTuning.max_mm`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+#: What the daemon can be told (``ppc.feedback``) and what can be in effect.
+SETTINGS = ("auto", "off", "estimate", "mocap")
+SOURCES = ("off", "estimate", "mocap")
+#: A mocap frame further than this from the last accepted one (within `JUMP_WINDOW_S`) is a
+#: wrong marker or a swap, not the tip: it is dropped, never followed.
+MAX_JUMP_MM = 50.0
+JUMP_WINDOW_S = 0.25
+#: Scale of positions and velocities in the regression (mm, mm/s): keeps it well conditioned.
+_SCALE = 100.0
+_HISTORY = 128  # ticks of aims kept for pairing (≫ the lag plus the mocap latency)
+
+
+@dataclass(frozen=True)
+class FeedbackTuning:
+    """Constants chosen by measurement on the twin (see the README's PPC section)."""
+
+    lag_ticks: int = 8  # set-point → tip: an aim at tick j is observed at tick j
+    max_mm: float = 40.0  # largest correction |c − T|
+    process: float = 1e-6  # random-walk variance of each parameter per tick
+    noise: float = 1e-4  # measurement variance, in (mm / 100)²
+    prior: float = 1e-2  # initial parameter variance
+    leak: float = 1e-3  # pull towards the identity per tick
+    handover: float = 0.02  # smoothing of mocap − estimate per observed tick
+    workspace_mm: float = 120.0  # mocap frames outside this radius are dropped
+
+
+class TipFeedback:
+    """The online model of the chain, its inversion, and the choice of measurement."""
+
+    def __init__(
+        self,
+        setting: str = "auto",
+        tuning: FeedbackTuning | None = None,
+        mocap_timeout_ticks: int = 5,
+        period_s: float = 0.02,
+    ) -> None:
+        if setting not in SETTINGS:
+            raise ValueError(f"feedback {setting!r}: expected one of {', '.join(SETTINGS)}")
+        self.setting = setting
+        self.tuning = tuning or FeedbackTuning()
+        self.mocap_timeout_ticks = mocap_timeout_ticks
+        self.period_s = period_s
+        self._jump_ticks = max(1, round(JUMP_WINDOW_S / period_s))
+        self.mocap_accepted = 0
+        self.mocap_dropped: dict[str, int] = {"non-finite": 0, "workspace": 0, "jump": 0}
+        self._prior = np.zeros((5, 2))
+        self._prior[0, 0] = self._prior[1, 1] = 1.0
+        self.theta = self._prior.copy()
+        self.cov = np.eye(5) * self.tuning.prior
+        self._q = np.eye(5) * self.tuning.process
+        self._aims = np.zeros((_HISTORY, 5))  # regressor rows by aim tick
+        self._aimed = np.full(_HISTORY, -1, dtype=np.int64)  # which tick each row is for
+        self._clipped = np.zeros(_HISTORY, dtype=bool)
+        self._est = np.zeros((_HISTORY, 2))
+        self._est_tick = np.full(_HISTORY, -1, dtype=np.int64)
+        self._previous: np.ndarray | None = None
+        self._mocap_at = -(1 << 62)  # tick of arrival of the last accepted frame
+        self._now = 0  # the newest tick seen
+        self._mocap_last = np.zeros(2)
+        self._offset = np.zeros(2)  # mocap − estimate, for the hand-over
+
+    # ------------------------------------------------------------------ aiming
+
+    @property
+    def source(self) -> str:
+        """The measurement in effect now: off, estimate or mocap."""
+        if self.setting == "off":
+            return "off"
+        fresh = self._now - self._mocap_at <= self.mocap_timeout_ticks
+        if self.setting == "mocap":
+            return "mocap" if fresh else "off"
+        if self.setting == "estimate":
+            return "estimate"
+        return "mocap" if fresh else "estimate"
+
+    def reset(self) -> None:
+        """A pause or a gap: the aims no longer continue; what was learned of the tail stays."""
+        self._previous = None
+        self._aimed.fill(-1)
+        self._est_tick.fill(-1)
+
+    def aim(self, tick: int, target: np.ndarray) -> np.ndarray:
+        """The corrected target for the aim at ``tick`` (the tick the tip should be there)."""
+        target = np.asarray(target, dtype=np.float64)
+        velocity = (
+            np.zeros(2) if self._previous is None else (target - self._previous) / self.period_s
+        )
+        self._previous = target
+        if self.source == "off":
+            corrected = target
+        else:
+            a, b = self.theta[0:2].T, self.theta[4] * _SCALE
+            rhs = target - self.theta[2:4].T @ velocity - b
+            det = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
+            corrected = target
+            if det > 0.1:  # an inversion that would amplify tenfold is not trusted
+                corrected = (
+                    np.array(
+                        [a[1, 1] * rhs[0] - a[0, 1] * rhs[1], a[0, 0] * rhs[1] - a[1, 0] * rhs[0]]
+                    )
+                    / det
+                )
+            step = corrected - target
+            size = math.hypot(step[0], step[1])
+            if size > self.tuning.max_mm:
+                corrected = target + step * (self.tuning.max_mm / size)
+        row = tick % _HISTORY
+        self._aims[row, 0:2] = corrected / _SCALE
+        self._aims[row, 2:4] = velocity / _SCALE
+        self._aims[row, 4] = 1.0
+        self._aimed[row] = tick
+        self._clipped[row] = False
+        return corrected
+
+    def clipped(self, tick: int) -> None:
+        """The aim at ``tick`` needed a set-point beyond a pressure limit: the tip could not
+        follow it, and the model must not learn that the tail cannot move."""
+        self._clipped[tick % _HISTORY] = True
+
+    # --------------------------------------------------------------- observing
+
+    def observe(self, tick: int, estimate: np.ndarray) -> None:
+        """The FK estimate for ``tick`` (the current tick); learns from it unless mocap is in
+        effect."""
+        self._now = tick
+        row = tick % _HISTORY
+        self._est[row] = estimate
+        self._est_tick[row] = tick
+        if self.source == "estimate" and np.isfinite(estimate).all():
+            self._learn(tick, estimate + self._offset)
+
+    def mocap(self, tick: int, yz: np.ndarray, now: int) -> None:
+        """A mocap frame of the tip as it was at ``tick`` (arrival minus latency), arriving
+        at tick ``now``. Implausible frames are dropped and counted."""
+        self._now = max(self._now, now)
+        yz = np.asarray(yz, dtype=np.float64)
+        if not np.isfinite(yz).all():
+            self.mocap_dropped["non-finite"] += 1
+            return
+        if math.hypot(yz[0], yz[1]) > self.tuning.workspace_mm:
+            self.mocap_dropped["workspace"] += 1
+            return
+        recent = now - self._mocap_at <= self._jump_ticks
+        if recent and math.hypot(*(yz - self._mocap_last)) > MAX_JUMP_MM:
+            self.mocap_dropped["jump"] += 1
+            return
+        self.mocap_accepted += 1
+        self._mocap_at, self._mocap_last = now, yz
+        row = tick % _HISTORY
+        if self._est_tick[row] == tick:
+            self._offset += self.tuning.handover * (yz - self._est[row] - self._offset)
+        if self.setting in ("auto", "mocap"):
+            self._learn(tick, yz)
+
+    def _learn(self, tick: int, y: np.ndarray) -> None:
+        row = tick % _HISTORY
+        if self._aimed[row] != tick or self._clipped[row]:
+            return  # no aim for that tick (a gap, too long ago), or one the tail could not follow
+        phi = self._aims[row]
+        cov_phi = self.cov @ phi
+        gain = cov_phi / (self.tuning.noise + phi @ cov_phi)
+        self.theta += np.outer(gain, y / _SCALE - phi @ self.theta)
+        self.theta += self.tuning.leak * (self._prior - self.theta)
+        self.cov -= np.outer(gain, cov_phi)
+        self.cov += self._q
+
+    def figures(self) -> dict[str, object]:
+        """For `tailctl status`: the model and the mocap counts."""
+        return {
+            "gain": np.round(self.theta[0:2].T, 3).tolist(),
+            "lead": np.round(self.theta[2:4].T, 3).tolist(),
+            "offset_mm": np.round(self.theta[4] * _SCALE, 2).tolist(),
+            "handover_mm": np.round(self._offset, 2).tolist(),
+            "mocap_accepted": self.mocap_accepted,
+            "mocap_dropped": dict(self.mocap_dropped),
+        }
