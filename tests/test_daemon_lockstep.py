@@ -192,6 +192,11 @@ class _FailingPipeline:
     def estimate(self, kpa):
         return np.full(2, np.nan)
 
+    def observe(self, tick, estimate, mocap):
+        pass
+
+    feedback_source = "off"
+
 
 def test_failing_pipeline_trips_safe_not_the_loop():
     cfg = with_backend(load(None), "mock")

@@ -22,6 +22,7 @@ from tailctl.cli import EXIT_FAULT, EXIT_OK, UsageError, bench_group, config_fro
 from tailctl.config import N_CHANNELS, Config
 from tailctl.daemon import Runtime, recording_header
 from tailctl.hal.rig import open_hardware
+from tailctl.net.protocol import TelemetryFlag
 from tailctl.ppc.pipeline import pipeline_or_reason
 from tailctl.telemetry import logs
 from tailctl.telemetry.recorder import Recorder
@@ -102,7 +103,9 @@ def _status(args: argparse.Namespace) -> int:
     net = status.get("net", {})
     lat = status.get("lateness_us", {})
     print(f"state      {status.get('state')}  ({status.get('reason')})")
+    fb = status.get("feedback", {})
     print(f"mode       {status.get('mode')}   ppc: {status.get('ppc')}")
+    print(f"feedback   {fb.get('in_effect')} (ppc.feedback: {fb.get('setting')})")
     print(
         f"ticks      {status.get('ticks')} at {status.get('rate_hz')} Hz, "
         f"{status.get('overruns')} overruns, {status.get('skipped')} skipped"
@@ -121,6 +124,12 @@ def _fmt(values: np.ndarray) -> str:
     return " ".join("  --  " if not math.isfinite(v) else f"{v:6.1f}" for v in values)
 
 
+def _feedback(flags: int) -> str:
+    if flags & TelemetryFlag.FEEDBACK_MOCAP:
+        return "mocap"
+    return "estimate" if flags & TelemetryFlag.FEEDBACK_ESTIMATE else "off"
+
+
 def monitor_table(t: Any) -> str:
     """One screen of a TELEMETRY record (`tailctl.net.protocol.Telemetry`)."""
     inflate = "".join("I" if t.valve_bits >> k & 1 else "." for k in range(N_CHANNELS))
@@ -128,7 +137,7 @@ def monitor_table(t: Any) -> str:
     age = "none" if t.target_age_ms == 0xFFFF else f"{t.target_age_ms} ms"
     return "\n".join(
         [
-            f"tick {t.tick:>9}  state {t.state_name:<5} {t.reason}",
+            f"tick {t.tick:>9}  state {t.state_name:<5} {t.reason}  feedback {_feedback(t.flags)}",
             "channel   " + " ".join(f"{k:>6}" for k in range(N_CHANNELS)),
             "kPa       " + _fmt(t.measured_kpa),
             "set-point " + _fmt(t.setpoint_kpa),

@@ -86,12 +86,16 @@ def _demo(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     mode = args.mode or cfg.ppc.mode
     print(
-        f"tailctl demo: daemon on the twin, PPC mode {mode}, models {directory}; "
+        f"tailctl demo: daemon on the twin, PPC mode {mode}, feedback {cfg.ppc.feedback} "
+        f"({'mocap datagrams from the twin' if args.mocap else 'no camera: the FK estimate'}), "
+        f"models {directory}; "
         f"streaming {', '.join(demo.SHAPES)} at {args.speed:g} mm/s over UDP…",
         flush=True,
     )
     try:
-        results = demo.run(cfg, directory, mode, args.speed, args.loops, args.port)
+        results = demo.run(
+            cfg, directory, mode, args.speed, args.loops, args.port, mocap=args.mocap
+        )
     except (ModelError, PipelineError) as exc:
         print(f"tailctl: demo: {exc}", file=sys.stderr)
         return EXIT_FAULT
@@ -213,6 +217,11 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     dm.add_argument("--loops", type=int, default=2, help="loops per shape (first: warm-up)")
     dm.add_argument("--models", metavar="DIR", help="models folder (default: config, shipped)")
     dm.add_argument("--port", type=int, help="UDP port (default: a free one)")
+    dm.add_argument(
+        "--mocap",
+        action="store_true",
+        help="the twin's camera sends MOCAP datagrams (feedback from mocap, not the estimate)",
+    )
     dm.add_argument("--out", default="demo-report", metavar="DIR", help="where plots go")
     dm.set_defaults(func=_demo)
     needs_extra(dm, "sim")

@@ -95,7 +95,11 @@ class Runtime:
             tick=record.tick,
             state=int(record.state),
             flags=telemetry_flags(
-                stale, record.sensor_fault, record.bus_error, record.mode == "target"
+                stale,
+                record.sensor_fault,
+                record.bus_error,
+                record.mode == "target",
+                record.feedback,
             ),
             target_age_ms=age_ms(record.t, record.input_at),
             valve_bits=record.valves,
@@ -155,6 +159,7 @@ class Runtime:
             "valve_switches": d.controller.switches.tolist(),
             "refused": dict(d.inputs.refused),
             "ppc": d.inputs.ppc_unavailable or "ready",
+            "feedback": self._feedback_status(),
             "trips": d.supervisor.trips,
             "publish_errors": d.publish_errors,
             "sched": self.loop_thread.sched,
@@ -174,6 +179,18 @@ class Runtime:
                 "chunks": self.recorder.chunks_written,
                 "error": None if self.recorder.error is None else str(self.recorder.error),
             }
+        return out
+
+    def _feedback_status(self) -> dict[str, Any]:
+        """The configured setting, what is in effect, and the identified model of the chain."""
+        latest = self.daemon.latest
+        out: dict[str, Any] = {
+            "setting": self.cfg.ppc.feedback,
+            "in_effect": "off" if latest is None else latest.feedback,
+        }
+        model = getattr(self.daemon.pipeline, "feedback", None)
+        if model is not None:
+            out.update(model.figures())
         return out
 
     async def run(self) -> int:

@@ -41,6 +41,7 @@ class TickRecord:
     estimate: tuple[float, float]
     mocap: tuple[float, float]
     mode: str
+    feedback: str  # what corrected the PPC's aims this tick: off | estimate | mocap
     healthy: bool  # read and write both went through
     sensor_fault: bool
     bus_error: bool
@@ -149,6 +150,7 @@ class Daemon:
             estimate=estimate,
             mocap=NO_POINT if self.inputs.mocap is None else self.inputs.mocap[0],
             mode=self.inputs.mode,
+            feedback=self._feedback_source(),
             healthy=healthy,
             sensor_fault=bool(reading is not None and reading.faults),
             bus_error=not healthy,
@@ -241,6 +243,11 @@ class Daemon:
         except Exception:  # the set-points of this tick are written; the next aims go on
             return NO_POINT
         return (float(estimate[0]), float(estimate[1]))
+
+    def _feedback_source(self) -> str:
+        if self.pipeline is None or self.inputs.mode != "target":
+            return "off"
+        return self.pipeline.feedback_source
 
     def _new_mocap(self, now: float) -> tuple[np.ndarray, int] | None:
         """The newest mocap frame if it arrived since the last tick, with its capture tick."""

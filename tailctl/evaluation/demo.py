@@ -22,7 +22,7 @@ import numpy as np
 
 from tailctl.config import Config, with_backend
 from tailctl.evaluation import evaluate, scoring
-from tailctl.ppc.pipeline import open_pipeline
+from tailctl.ppc.pipeline import feedback_from_config, open_pipeline
 
 SHAPES = ("circle", "hexagon", "square")
 
@@ -33,6 +33,7 @@ class Sample:
     target: tuple[float, float]
     tip: np.ndarray
     estimate: tuple[float, float]
+    feedback: str
 
 
 @dataclass(frozen=True)
@@ -107,18 +108,31 @@ def run(
     loops: int = 2,
     port: int | None = None,
     shapes: tuple[str, ...] = SHAPES,
+    mocap: bool = False,
 ) -> list[ShapeResult]:
-    """Run the daemon on the twin, stream the shapes over UDP, score each one."""
+    """Run the daemon on the twin, stream the shapes over UDP, score each one.
+
+    The task-space feedback is the config's (``ppc.feedback``); with ``mocap`` the twin's
+    camera sends its frames to the daemon as MOCAP datagrams, as a lab's mocap host would.
+    """
     from tailctl.control.safety import State
     from tailctl.daemon import Runtime, TickRecord
+    from tailctl.net.client import TailClient
     from tailctl.sim import SimRig, WallClockRunner
+    from tailctl.sim.mocap import mocap_datagrams
     from tailctl.telemetry import logs
 
     cfg = demo_config(cfg, port)
     logs.configure(cfg.logging.level, "console")
     pipeline = open_pipeline(
-        models_dir, mode, cfg.limits.min_kpa, cfg.limits.max_kpa, ahead_ticks=cfg.ppc.ahead_ticks
+        models_dir,
+        mode,
+        cfg.limits.min_kpa,
+        cfg.limits.max_kpa,
+        ahead_ticks=cfg.ppc.ahead_ticks,
+        feedback=feedback_from_config(cfg),
     )
+    camera = TailClient("127.0.0.1", cfg.net.port) if mocap else None
     cases = [evaluate.Case(shape, speed_mm_s, loops) for shape in shapes]
     plans = [evaluate.plan(c) for c in cases]
     samples: list[Sample] = []
@@ -136,7 +150,9 @@ def run(
             if record.mode == "target" and record.state is State.RUN:
                 with runner.lock:
                     tip = rig.twin.tip_mm.copy()
-                samples.append(Sample(record.tick, record.target, tip, record.estimate))
+                samples.append(
+                    Sample(record.tick, record.target, tip, record.estimate, record.feedback)
+                )
 
         runtime.daemon.on_tick = on_tick
         client = threading.Thread(
@@ -153,6 +169,8 @@ def run(
             ),
             daemon=True,
         )
+        if camera is not None:
+            rig.twin.on_mocap(mocap_datagrams(camera))
         rig.twin.step(rig.twin.dt)  # compile the twin's kernels before the clock starts
         runner.start()
         client.start()
@@ -161,6 +179,8 @@ def run(
         finally:
             runner.stop()
             client.join(timeout=5.0)
+            if camera is not None:
+                camera.close()
     if errors:
         raise RuntimeError(f"demo client failed: {errors[0]}") from errors[0]
     if code != 0:
@@ -180,20 +200,24 @@ def _score(
     target = np.array([s.target for s in part])
     tip = np.array([s.tip for s in part])
     est = np.array([s.estimate for s in part])
-    run = evaluate.Run("udp_demo", case, mode, "ikp" if mode == "ppc-ikp" else "ik", target, tip)
+    # What was in effect for most of the scored part (mocap can start late or drop out).
+    used = max(("off", "estimate", "mocap"), key=[s.feedback for s in part].count)
+    ik = "ikp" if mode == "ppc-ikp" else "ik"
+    run = evaluate.Run("udp_demo", case, mode, ik, target, tip, feedback=used)
     return ShapeResult(run, scoring.rmse_yz(tip, est), frames)
 
 
 def table(results: list[ShapeResult]) -> str:
     lines = [
-        "| shape | mm/s | mode | RMSE Y mm | RMSE Z mm | nRMSE % | FK estimate vs tip mm |",
-        "|---|---:|---|---:|---:|---:|---|",
+        "| shape | mm/s | mode | feedback | RMSE Y mm | RMSE Z mm | nRMSE % "
+        "| FK estimate vs tip mm |",
+        "|---|---:|---|---|---:|---:|---:|---|",
     ]
     for r in results:
         row = r.run.row()
         ey, ez = r.estimate_rmse_mm
         lines.append(
-            f"| {row['shape']} | {row['speed_mm_s']:g} | {row['mode']} | "
+            f"| {row['shape']} | {row['speed_mm_s']:g} | {row['mode']} | {row['feedback']} | "
             f"{row['rmse_y_mm']:.2f} | {row['rmse_z_mm']:.2f} | {row['nrmse_pct']:.2f} |"
             f" ({ey:.1f}, {ez:.1f}) |"
         )

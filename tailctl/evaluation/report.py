@@ -17,6 +17,7 @@ import numpy as np
 
 from tailctl.evaluation import scoring
 from tailctl.evaluation.evaluate import NON_STATIC, QUASI_STATIC, SWEEPS, Run, hysteresis_pct
+from tailctl.ppc.trajectories import TICK_S
 
 #: The compensated modes whose gain over IK-only the report states.
 AIMED = ("ppc", "ppc-ahead", "ppc-ikp")
@@ -27,14 +28,54 @@ WHERE_TITLE = {
 
 
 def _label(row: dict[str, Any]) -> str:
-    return f"{row['mode']} (GRU)" if row["ik"] == "ik_gru" else str(row["mode"])
+    label = f"{row['mode']} (GRU)" if row["ik"] == "ik_gru" else str(row["mode"])
+    if row.get("feedback", "off") != "off":
+        label += f" + {row['feedback']}"
+    if row.get("tail", "default") != "default":
+        label += f" [{row['tail']}]"
+    return label
+
+
+def _open_loop(r: Run) -> bool:
+    """The paper's comparison: no task-space feedback, the default twin."""
+    return r.feedback == "off" and r.tail == "default"
+
+
+def feedback_summary(runs: Sequence[Run]) -> list[dict[str, Any]]:
+    """Worst nRMSE of the feedback runs' mode per tail and feedback, non-static and
+    quasi-static apart (the acceptance figures of the closed loop)."""
+    modes = {r.mode for r in runs if r.feedback != "off"}
+    out = []
+    for tail in ("default", "held-out"):
+        for feedback in ("off", "estimate", "mocap"):
+            for kind, shapes in (("non-static", NON_STATIC), ("quasi-static", QUASI_STATIC)):
+                got = [
+                    r.row()["nrmse_pct"]
+                    for r in runs
+                    if r.where == "closed_loop"
+                    and r.mode in modes
+                    and r.tail == tail
+                    and r.feedback == feedback
+                    and r.case.shape in shapes
+                ]
+                if got:
+                    out.append(
+                        {
+                            "tail": tail,
+                            "feedback": feedback,
+                            "shapes": kind,
+                            "worst_nrmse_pct": round(max(got), 2),
+                            "runs": len(got),
+                        }
+                    )
+    return out
 
 
 def reductions(runs: Sequence[Run], mode: str = "ppc") -> list[dict[str, Any]]:
     """``mode`` vs IK-only (LSTM) per place, shape and speed, on the non-static shapes."""
     by: dict[tuple[str, str, float], dict[str, tuple[float, float]]] = defaultdict(dict)
     for r in runs:
-        if r.case.shape in NON_STATIC and r.ik != "ik_gru":
+        if r.case.shape in NON_STATIC and r.ik != "ik_gru" and _open_loop(r):
             by[(r.where, r.case.shape, r.case.speed_mm_s)][r.mode] = scoring.rmse_yz(
                 r.target, r.achieved
             )
@@ -57,7 +98,7 @@ def summary(runs: Sequence[Run]) -> dict[str, Any]:
     """Headline figures: worst PPC nRMSE, mean reductions, hysteresis rates."""
     result: dict[str, Any] = {}
     for where in ("fk_sim", "closed_loop"):
-        mine = [r for r in runs if r.where == where]
+        mine = [r for r in runs if r.where == where and _open_loop(r)]
         if not mine:
             continue
         ppc = [r.row()["nrmse_pct"] for r in mine if r.mode == "ppc" and r.case.shape in NON_STATIC]
@@ -77,13 +118,19 @@ def summary(runs: Sequence[Run]) -> dict[str, Any]:
             },
             "hysteresis_pct": hyst,
         }
+    fb = feedback_summary(runs)
+    if fb:
+        result["feedback"] = fb
     return result
 
 
 def markdown(runs: Sequence[Run], bench: dict[str, Any] | None = None) -> str:
     lines = ["# PPC evaluation", ""]
     s = summary(runs)
-    for where, figures in s.items():
+    for where in ("fk_sim", "closed_loop"):
+        if where not in s:
+            continue
+        figures = s[where]
         cuts = ", ".join(
             f"{m} {figures[m.replace('-', '_') + '_reduction_mean_pct']} %" for m in AIMED
         )
@@ -130,6 +177,19 @@ def markdown(runs: Sequence[Run], bench: dict[str, Any] | None = None) -> str:
             lines += ["", "Hysteresis rate of the reciprocating sweeps (paper §IV.E):", ""]
             lines += [f"- {k}: {v} %" for k, v in hyst.items()]
         lines.append("")
+    if "feedback" in s:
+        lines += [
+            "## Task-space feedback (closed loop, the default mode)",
+            "",
+            "| tail | feedback | shapes | runs | worst nRMSE % |",
+            "|---|---|---|---:|---:|",
+        ]
+        lines += [
+            f"| {x['tail']} | {x['feedback']} | {x['shapes']} | {x['runs']} | "
+            f"{x['worst_nrmse_pct']:.2f} |"
+            for x in s["feedback"]
+        ]
+        lines.append("")
     if bench is not None:
         lines += ["## Latency (`tailctl bench ppc`)", "", "```", json.dumps(bench), "```", ""]
     lines += [
@@ -148,7 +208,8 @@ def plot(runs: Iterable[Run], path: Path, title: str) -> Path:
     import matplotlib.pyplot as plt
 
     runs = list(runs)
-    fig, ax = plt.subplots(figsize=(5, 5))
+    fig = plt.figure(figsize=(11, 5))
+    ax = fig.add_subplot(1, 2, 1)
     ax.plot(*runs[0].target.T, "k--", lw=1.2, label="target")
     for r in runs:
         ax.plot(*r.achieved.T, lw=1, label=_label(r.row()))
@@ -157,6 +218,15 @@ def plot(runs: Iterable[Run], path: Path, title: str) -> Path:
     ax.set_aspect("equal")
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=7)
+    t = np.arange(len(runs[0].target)) * TICK_S
+    for row, axis in enumerate("YZ"):
+        over = fig.add_subplot(2, 2, 2 * row + 2)
+        over.plot(t, runs[0].target[:, row], "k--", lw=1.2)
+        for r in runs:
+            over.plot(t[: len(r.achieved)], r.achieved[:, row], lw=1)
+        over.set_ylabel(f"{axis} (mm)")
+        if row == 1:
+            over.set_xlabel("time in the scored part (s)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -182,6 +252,7 @@ def write(runs: Sequence[Run], out: Path, bench: dict[str, Any] | None = None) -
                 r
                 for r in runs
                 if r.where == where
+                and r.tail == "default"
                 and r.case.shape == shape
                 and r.mode in ("ik-only", *AIMED)
                 and r.ik != "ik_gru"

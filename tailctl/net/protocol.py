@@ -117,6 +117,8 @@ class TelemetryFlag(IntEnum):
     SENSOR_FAULT = 2
     BUS_ERROR = 4
     PPC_ACTIVE = 8  # set-points come from PPC, not from PRESSURE datagrams
+    FEEDBACK_ESTIMATE = 16  # the PPC's aims are corrected from the FK estimate
+    FEEDBACK_MOCAP = 32  # … from mocap frames
 
 
 class ProtocolError(ValueError):

@@ -77,7 +77,9 @@ class TelemetryPublisher:
         self._socks.clear()
 
 
-def telemetry_flags(stale: bool, sensor_fault: bool, bus_error: bool, ppc: bool) -> int:
+def telemetry_flags(
+    stale: bool, sensor_fault: bool, bus_error: bool, ppc: bool, feedback: str = "off"
+) -> int:
     flags = 0
     if stale:
         flags |= TelemetryFlag.TARGET_STALE
@@ -87,6 +89,10 @@ def telemetry_flags(stale: bool, sensor_fault: bool, bus_error: bool, ppc: bool)
         flags |= TelemetryFlag.BUS_ERROR
     if ppc:
         flags |= TelemetryFlag.PPC_ACTIVE
+    if feedback == "estimate":
+        flags |= TelemetryFlag.FEEDBACK_ESTIMATE
+    elif feedback == "mocap":
+        flags |= TelemetryFlag.FEEDBACK_MOCAP
     return flags
 
 

@@ -53,6 +53,15 @@ class TimedPipeline:
         self.ns[-1:] = [self.ns[-1] + time.perf_counter_ns() - t0] if self.ns else []
         return out
 
+    def observe(self, tick: int, estimate: np.ndarray, mocap: Any) -> None:
+        t0 = time.perf_counter_ns()
+        self.pipeline.observe(tick, estimate, mocap)
+        self.ns[-1:] = [self.ns[-1] + time.perf_counter_ns() - t0] if self.ns else []
+
+    @property
+    def feedback_source(self) -> str:
+        return self.pipeline.feedback_source
+
     def reset(self) -> None:
         self.pipeline.reset()
 
