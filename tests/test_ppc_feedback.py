@@ -1,0 +1,233 @@
+"""Task-space feedback (`tailctl.ppc.feedback`) against a plant whose answer is known, and in
+the daemon: which source is in effect, wild mocap frames dropped, set-points inside limits."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from tailctl.config import Config, with_backend
+from tailctl.control.safety import Command, State
+from tailctl.net.protocol import TelemetryFlag
+from tailctl.ppc.feedback import MAX_JUMP_MM, FeedbackTuning, TipFeedback
+from tailctl.ppc.trajectories import circle
+
+LAG = 8
+
+
+class AffinePlant:
+    """A tail the nets got wrong: the tip goes to ``gain @ aim + offset`` ``LAG`` ticks after
+    the aim was made (an exactly identifiable chain)."""
+
+    def __init__(self, gain: np.ndarray, offset: np.ndarray) -> None:
+        self.gain, self.offset = gain, offset
+
+    def tip(self, aim: np.ndarray) -> np.ndarray:
+        return self.gain @ aim + self.offset
+
+
+def _track(fb: TipFeedback, plant: AffinePlant, path: np.ndarray, loops: int) -> np.ndarray:
+    """Tip error per tick while the feedback aims along ``loops`` repeats of ``path``."""
+    targets = np.concatenate([path] * loops)
+    aims: dict[int, np.ndarray] = {}
+    errors = []
+    for tick in range(len(targets) - LAG):
+        aims[tick + LAG] = fb.aim(tick + LAG, targets[tick + LAG])
+        if tick in aims:
+            y = plant.tip(aims[tick])
+            fb.observe(tick, y)
+            errors.append(np.linalg.norm(y - targets[tick]))
+    return np.array(errors)
+
+
+SHRUNK_TURNED = AffinePlant(
+    np.array([[0.85, -0.12], [0.10, 0.9]]), np.array([3.0, -4.0])
+)  # what the twin's open-loop PPC does (shrunk, turned by the lag, offset)
+
+
+def test_estimate_feedback_learns_a_wrong_chain_and_removes_its_error() -> None:
+    fb = TipFeedback("estimate", FeedbackTuning(lag_ticks=LAG))
+    loop = len(circle(speed_mm_s=75.0))
+    errors = _track(fb, SHRUNK_TURNED, circle(speed_mm_s=75.0), loops=4)
+    open_loop = _track(TipFeedback("off"), SHRUNK_TURNED, circle(speed_mm_s=75.0), loops=4)
+    assert open_loop[-loop:].mean() > 5.0  # the uncorrected chain misses by millimetres
+    assert errors[-loop:].mean() < 0.05 * open_loop[-loop:].mean()
+    assert errors[-loop:].mean() < errors[: loop // 4].mean()  # it learned, it was not given
+    # On a circle a turn and a lead are the same thing, so only the corrected aims are
+    # checked, not which of the model's terms took up the error.
+
+
+def test_off_leaves_every_aim_alone() -> None:
+    fb = TipFeedback("off")
+    errors = _track(fb, SHRUNK_TURNED, circle(speed_mm_s=75.0), loops=2)
+    assert fb.source == "off"
+    loop = len(circle(speed_mm_s=75.0))
+    assert errors[-loop:].mean() == pytest.approx(errors[:loop].mean(), rel=0.05)
+
+
+def test_the_correction_is_bounded() -> None:
+    hopeless = AffinePlant(np.eye(2) * 0.2, np.array([60.0, 0.0]))
+    fb = TipFeedback("estimate", FeedbackTuning(lag_ticks=LAG, max_mm=15.0))
+    targets = circle(speed_mm_s=60.0)
+    for tick in range(3 * len(targets)):
+        t = targets[tick % len(targets)]
+        c = fb.aim(tick + LAG, t)
+        assert np.linalg.norm(c - t) <= 15.0 + 1e-9
+        if tick >= LAG:
+            fb.observe(tick, hopeless.tip(t))
+
+
+def test_aims_that_hit_a_pressure_limit_teach_nothing() -> None:
+    fb = TipFeedback("estimate", FeedbackTuning(lag_ticks=LAG))
+    for tick in range(200):
+        fb.aim(tick + LAG, np.array([30.0, 0.0]))
+        fb.clipped(tick + LAG)
+        if tick >= LAG:
+            fb.observe(tick, np.array([10.0, 0.0]))  # the tail is stuck at the limit
+    assert fb.figures()["offset_mm"] == [0.0, 0.0]
+    assert np.allclose(fb.figures()["gain"], np.eye(2))
+
+
+def test_mocap_is_used_while_fresh_then_the_estimate_takes_over() -> None:
+    fb = TipFeedback("auto", FeedbackTuning(lag_ticks=LAG), mocap_timeout_ticks=5)
+    fb.observe(0, np.zeros(2))
+    assert fb.source == "estimate"
+    fb.mocap(0, np.array([1.0, 2.0]), now=1)
+    fb.observe(1, np.zeros(2))
+    assert fb.source == "mocap"
+    fb.observe(6, np.zeros(2))
+    assert fb.source == "mocap"
+    fb.observe(7, np.zeros(2))
+    assert fb.source == "estimate"
+    only_mocap = TipFeedback("mocap", mocap_timeout_ticks=5)
+    only_mocap.observe(0, np.zeros(2))
+    assert only_mocap.source == "off"  # no camera: no correction rather than a guess
+
+
+@pytest.mark.parametrize(
+    ("frame", "reason"),
+    [((math.nan, 0.0), "non-finite"), ((130.0, 0.0), "workspace"), ((0.0, 0.0), "jump")],
+)
+def test_implausible_mocap_frames_are_dropped_and_counted(frame: tuple, reason: str) -> None:
+    fb = TipFeedback("auto")
+    fb.mocap(0, np.array([MAX_JUMP_MM + 5.0, 0.0]), now=0)
+    fb.mocap(1, np.array(frame), now=1)
+    assert fb.mocap_dropped[reason] == 1
+    assert fb.mocap_accepted == 1
+
+
+def test_a_jump_after_a_long_dropout_is_a_reacquired_marker() -> None:
+    fb = TipFeedback("auto", period_s=0.02)
+    fb.mocap(0, np.array([60.0, 0.0]), now=0)
+    fb.mocap(100, np.array([0.0, 0.0]), now=100)  # 2 s later: a new fix, not a jump
+    assert fb.mocap_accepted == 2
+
+
+def test_hand_over_keeps_what_mocap_taught() -> None:
+    """The nets' estimate is 6 mm off the real tip; after mocap drops out, learning from the
+    estimate must not undo the correction mocap found."""
+    plant = AffinePlant(np.eye(2), np.array([0.0, -6.0]))  # the real tip
+    fb = TipFeedback("auto", FeedbackTuning(lag_ticks=LAG), mocap_timeout_ticks=5)
+    path = circle(speed_mm_s=60.0)
+    targets = np.concatenate([path] * 4)
+    aims: dict[int, np.ndarray] = {}
+    errors = []
+    half = len(targets) // 2
+    for tick in range(len(targets) - LAG):
+        aims[tick + LAG] = fb.aim(tick + LAG, targets[tick + LAG])
+        if tick in aims:
+            y = plant.tip(aims[tick])
+            estimate = aims[tick]  # what the FK net believes: the aim, reached exactly
+            fb.observe(tick, estimate)
+            if tick < half:
+                fb.mocap(tick, y, now=tick)
+            errors.append(np.linalg.norm(y - targets[tick]))
+    assert fb.source == "estimate"
+    assert np.mean(errors[half - 100 : half]) < 1.0  # mocap corrected the 6 mm
+    assert np.mean(errors[-100:]) < 1.0  # and the estimate keeps it corrected
+    assert fb.figures()["handover_mm"][1] == pytest.approx(-6.0, abs=0.5)
+
+
+# --------------------------------------------------------------------- in the daemon
+
+
+@pytest.fixture
+def cfg() -> Config:
+    return with_backend(Config(), "mock")
+
+
+def test_daemon_runs_estimate_feedback_and_says_so(cfg: Config) -> None:
+    from tailctl.daemon import LockStep, Runtime
+    from tailctl.ppc.pipeline import pipeline_from_config
+    from tailctl.sim import SimRig
+
+    with SimRig(cfg) as rig:
+        runtime = Runtime(rig.cfg, rig.hardware, pipeline=pipeline_from_config(rig.cfg))
+        daemon = runtime.daemon
+        steps = LockStep(daemon, rig.twin.step)
+        daemon.inputs.put_command(Command.RESUME, steps.now)
+        path = circle(speed_mm_s=75.0)
+        for i in range(150):
+            daemon.inputs.put_targets(path[(i + np.arange(16)) % len(path)], steps.now, seq=i)
+            record = steps.tick()
+        assert record.state is State.RUN and record.feedback == "estimate"
+        flags = runtime.telemetry(record).flags
+        assert flags & TelemetryFlag.FEEDBACK_ESTIMATE and not flags & TelemetryFlag.FEEDBACK_MOCAP
+        status = runtime.status()["feedback"]
+        assert status["setting"] == "auto" and status["in_effect"] == "estimate"
+
+
+def test_wild_mocap_is_dropped_and_set_points_stay_inside_the_limits(cfg: Config) -> None:
+    from tailctl.daemon import Daemon, LockStep
+    from tailctl.ppc.pipeline import pipeline_from_config
+    from tailctl.sim import SimRig
+
+    tight = dataclasses.replace(cfg.limits, min_kpa=80.0, max_kpa=130.0)
+    cfg = dataclasses.replace(cfg, limits=tight)
+    rng = np.random.default_rng(3)
+    with SimRig(cfg) as rig:
+        pipeline = pipeline_from_config(rig.cfg)
+        daemon = Daemon(rig.cfg, rig.hardware, pipeline=pipeline)
+        steps = LockStep(daemon, rig.twin.step)
+        daemon.inputs.put_command(Command.RESUME, steps.now)
+        path = circle(speed_mm_s=75.0)
+        for i in range(400):
+            daemon.inputs.put_targets(path[(i + np.arange(16)) % len(path)], steps.now, seq=i)
+            tip = rig.twin.tip_mm
+            wild = (
+                tip + rng.choice([-1, 1], 2) * 80.0  # a swapped marker
+                if i % 7 == 0
+                else (np.array([math.nan, 0.0]) if i % 11 == 0 else tip)
+            )
+            daemon.inputs.put_mocap(tuple(wild), steps.now)
+            record = steps.tick()
+            assert record.state is State.RUN
+            assert np.all(record.setpoints >= 80.0) and np.all(record.setpoints <= 130.0)
+        model = pipeline.feedback
+        assert model is not None
+        assert model.mocap_dropped["jump"] > 0 and model.mocap_dropped["non-finite"] > 0
+        assert record.feedback == "mocap" and model.mocap_accepted > 200
+
+
+def test_eval_closed_loop_with_feedback_beats_open_loop_on_a_held_out_tail(cfg: Config) -> None:
+    """The shipped models on a twin tail no training set had: mocap feedback, then the
+    estimate, each against the open-loop run of the same mode."""
+    from tailctl.evaluation import evaluate
+    from tailctl.ppc.models import SHIPPED_MODELS
+    from tailctl.ppc.pipeline import load_models
+
+    models = load_models(SHIPPED_MODELS)
+    case = evaluate.Case("circle", 75.0, loops=2)
+    rows = {
+        fb: evaluate.closed_loop(
+            cfg, models, case, cfg.ppc.mode, feedback=fb, tail="held-out"
+        ).row()
+        for fb in ("off", "estimate", "mocap")
+    }
+    assert {r["feedback"] for r in rows.values()} == {"off", "estimate", "mocap"}
+    assert all(r["tail"] == "held-out" for r in rows.values())
+    assert rows["estimate"]["nrmse_pct"] < 0.9 * rows["off"]["nrmse_pct"]
+    assert rows["mocap"]["nrmse_pct"] < 0.6 * rows["off"]["nrmse_pct"]
