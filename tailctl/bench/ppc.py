@@ -2,7 +2,8 @@
 
 Streaming: one step of each net per tick with the recurrent state carried (`FusedChain`, one
 ``run()`` of the folded graph; the separate-session chain is timed too, to show what fusion
-buys). Window: what the paper's Raspberry Pi did (§V.B) — every tick the last 100 targets go
+buys), alone and with the task-space feedback's work of a tick (`TipFeedback`: aim, observe).
+Window: what the paper's Raspberry Pi did (§V.B) — every tick the last 100 targets go
 through IK, FK and P-comp from a zero state (the full-sequence graphs ``<name>.seq.onnx``)
 and the last sample is the set-point. All run in the same process, taking turns; the garbage
 collector is off while timing, as on the daemon's tick path.
@@ -18,6 +19,7 @@ import numpy as np
 
 from tailctl.ppc import trajectories
 from tailctl.ppc.chain import FusedChain, SeparateChain
+from tailctl.ppc.feedback import TipFeedback
 from tailctl.ppc.models import LoadedNet, load_net
 
 WINDOW = 100
@@ -80,8 +82,18 @@ def bench(
     n_blocks = max(1, -(-ticks // (BLOCK - SETTLE)))
     loop = trajectories.circle(repeat=2 + (n_blocks * BLOCK + cold + WINDOW) // 250)
     clock = time.perf_counter_ns
+    feedback = TipFeedback("estimate")
+    lag = feedback.tuning.lag_ticks
+
+    def with_feedback(i: int) -> None:
+        """The daemon's TARGET tick with task-space feedback: aim, the chain, observe."""
+        aim = feedback.aim(i + lag, loop[i + WINDOW])
+        fused.step(aim, aim)
+        feedback.observe(i, loop[i + WINDOW - lag])
+
     methods = {
         "stream": lambda i: fused.step(loop[i + WINDOW], loop[i + WINDOW]),
+        "feedback": with_feedback,
         "separate": lambda i: separate.step(loop[i + WINDOW], loop[i + WINDOW]),
         "window": lambda i: window.step(loop[i + 1 : i + 1 + WINDOW]),
     }
@@ -111,6 +123,8 @@ def bench(
     return {
         "stream_median_us": round(figures["stream"][0], 1),
         "stream_p99_us": round(figures["stream"][1], 1),
+        "stream_feedback_median_us": round(figures["feedback"][0], 1),
+        "stream_feedback_p99_us": round(figures["feedback"][1], 1),
         "window_median_us": round(figures["window"][0], 1),
         "window_p99_us": round(figures["window"][1], 1),
         "ratio": round(figures["window"][0] / figures["stream"][0], 1),

@@ -79,14 +79,17 @@ class TipFeedback:
         self._prior = np.zeros((5, 2))
         self._prior[0, 0] = self._prior[1, 1] = 1.0
         self.theta = self._prior.copy()
+        self._t = self.theta.ravel().tolist()  # the same, as floats for `aim`
         self.cov = np.eye(5) * self.tuning.prior
         self._q = np.eye(5) * self.tuning.process
+        self._keep = 1.0 - self.tuning.leak
+        self._pull = self._prior * self.tuning.leak
         self._aims = np.zeros((_HISTORY, 5))  # regressor rows by aim tick
         self._aimed = np.full(_HISTORY, -1, dtype=np.int64)  # which tick each row is for
         self._clipped = np.zeros(_HISTORY, dtype=bool)
         self._est = np.zeros((_HISTORY, 2))
         self._est_tick = np.full(_HISTORY, -1, dtype=np.int64)
-        self._previous: np.ndarray | None = None
+        self._previous: tuple[float, float] | None = None
         self._mocap_at = -(1 << 62)  # tick of arrival of the last accepted frame
         self._now = 0  # the newest tick seen
         self._mocap_last = np.zeros(2)
@@ -113,37 +116,36 @@ class TipFeedback:
         self._est_tick.fill(-1)
 
     def aim(self, tick: int, target: np.ndarray) -> np.ndarray:
-        """The corrected target for the aim at ``tick`` (the tick the tip should be there)."""
-        target = np.asarray(target, dtype=np.float64)
-        velocity = (
-            np.zeros(2) if self._previous is None else (target - self._previous) / self.period_s
-        )
-        self._previous = target
-        if self.source == "off":
-            corrected = target
+        """The corrected target for the aim at ``tick`` (the tick the tip should be there).
+
+        Scalar arithmetic on purpose: on 2-vectors it is several times cheaper than numpy
+        calls, and this runs on the tick before the valve write.
+        """
+        ty, tz = float(target[0]), float(target[1])
+        if self._previous is None:
+            vy = vz = 0.0
         else:
-            a, b = self.theta[0:2].T, self.theta[4] * _SCALE
-            rhs = target - self.theta[2:4].T @ velocity - b
-            det = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
-            corrected = target
+            vy = (ty - self._previous[0]) / self.period_s
+            vz = (tz - self._previous[1]) / self.period_s
+        self._previous = (ty, tz)
+        cy, cz = ty, tz
+        if self.source != "off":
+            # theta rows are the regressors (c_y, c_z, Ṫ_y, Ṫ_z, 1), columns the outputs.
+            a00, a10, a01, a11, b00, b10, b01, b11, o0, o1 = self._t
+            ry = ty - b00 * vy - b01 * vz - o0 * _SCALE
+            rz = tz - b10 * vy - b11 * vz - o1 * _SCALE
+            det = a00 * a11 - a01 * a10
             if det > 0.1:  # an inversion that would amplify tenfold is not trusted
-                corrected = (
-                    np.array(
-                        [a[1, 1] * rhs[0] - a[0, 1] * rhs[1], a[0, 0] * rhs[1] - a[1, 0] * rhs[0]]
-                    )
-                    / det
-                )
-            step = corrected - target
-            size = math.hypot(step[0], step[1])
+                cy, cz = (a11 * ry - a01 * rz) / det, (a00 * rz - a10 * ry) / det
+            size = math.hypot(cy - ty, cz - tz)
             if size > self.tuning.max_mm:
-                corrected = target + step * (self.tuning.max_mm / size)
+                k = self.tuning.max_mm / size
+                cy, cz = ty + (cy - ty) * k, tz + (cz - tz) * k
         row = tick % _HISTORY
-        self._aims[row, 0:2] = corrected / _SCALE
-        self._aims[row, 2:4] = velocity / _SCALE
-        self._aims[row, 4] = 1.0
+        self._aims[row] = (cy / _SCALE, cz / _SCALE, vy / _SCALE, vz / _SCALE, 1.0)
         self._aimed[row] = tick
         self._clipped[row] = False
-        return corrected
+        return np.array((cy, cz))
 
     def clipped(self, tick: int) -> None:
         """The aim at ``tick`` needed a set-point beyond a pressure limit: the tip could not
@@ -157,9 +159,11 @@ class TipFeedback:
         effect."""
         self._now = tick
         row = tick % _HISTORY
+        if not (math.isfinite(estimate[0]) and math.isfinite(estimate[1])):
+            return
         self._est[row] = estimate
         self._est_tick[row] = tick
-        if self.source == "estimate" and np.isfinite(estimate).all():
+        if self.source == "estimate":
             self._learn(tick, estimate + self._offset)
 
     def mocap(self, tick: int, yz: np.ndarray, now: int) -> None:
@@ -191,11 +195,15 @@ class TipFeedback:
             return  # no aim for that tick (a gap, too long ago), or one the tail could not follow
         phi = self._aims[row]
         cov_phi = self.cov @ phi
-        gain = cov_phi / (self.tuning.noise + phi @ cov_phi)
-        self.theta += np.outer(gain, y / _SCALE - phi @ self.theta)
-        self.theta += self.tuning.leak * (self._prior - self.theta)
-        self.cov -= np.outer(gain, cov_phi)
+        gain = cov_phi * (1.0 / (self.tuning.noise + float(phi @ cov_phi)))
+        theta = self.theta
+        theta += gain[:, None] * (y * (1.0 / _SCALE) - phi @ theta)
+        # Towards the prior: A ← A + leak (I − A), the other terms towards zero.
+        theta *= self._keep
+        theta += self._pull
+        self.cov -= gain[:, None] * cov_phi
         self.cov += self._q
+        self._t = theta.ravel().tolist()
 
     def figures(self) -> dict[str, object]:
         """For `tailctl status`: the model and the mocap counts."""
