@@ -7,13 +7,14 @@ path of the open-loop PPC is close to an affine image of the target — shrunk b
 turned by the residual lag, offset by a few mm — and an affine fit of it leaves 1–2 mm. So
 the feedback identifies the whole chain online as
 
-    y_j ≈ A c_j + B Ṫ_j + b
+    y_j ≈ A c_j + b
 
-(``c_j`` the corrected target the PPC aimed at tick ``j``, ``Ṫ_j`` the target's velocity then,
-``y_j`` the tip at tick ``j``) and inverts it for the next aims: ``c = A⁻¹ (T − B Ṫ − b)``.
-That is feedforward through an identified model, not a high-gain loop, so it is not limited
-by the loop's lag (≈ 10 ticks), and the parameters move slowly (a Kalman filter on a random
-walk, pulled back towards the identity so unexcited directions cannot wander).
+(``c_j`` the corrected target the PPC aimed at tick ``j``, ``y_j`` the tip at tick ``j``) and
+inverts it for the next aims: ``c = A⁻¹ (T − b)``. That is feedforward through an identified
+model, not a high-gain loop, so it is not limited by the loop's lag (≈ 10 ticks), and the
+parameters move slowly (a Kalman filter on a random walk, pulled back towards the identity so
+unexcited directions cannot wander). A velocity (lead) term was tried as well and measured
+worse: the look-ahead already aims at the right tick, and a lead term kicks at every corner.
 
 ``y`` is the mocap tip while it is fresh (a lab's camera), otherwise the FK estimate from the
 measured pressures (on the quadruped). The estimate cannot see the nets' own model error, so
@@ -38,7 +39,7 @@ SOURCES = ("off", "estimate", "mocap")
 #: wrong marker or a swap, not the tip: it is dropped, never followed.
 MAX_JUMP_MM = 50.0
 JUMP_WINDOW_S = 0.25
-#: Scale of positions and velocities in the regression (mm, mm/s): keeps it well conditioned.
+#: Scale of positions in the regression (mm): keeps it well conditioned.
 _SCALE = 100.0
 _HISTORY = 128  # ticks of aims kept for pairing (≫ the lag plus the mocap latency)
 
@@ -49,10 +50,10 @@ class FeedbackTuning:
 
     lag_ticks: int = 8  # set-point → tip: an aim at tick j is observed at tick j
     max_mm: float = 40.0  # largest correction |c − T|
-    process: float = 1e-6  # random-walk variance of each parameter per tick
+    process: float = 3e-6  # random-walk variance of each parameter per tick
     noise: float = 1e-4  # measurement variance, in (mm / 100)²
     prior: float = 1e-2  # initial parameter variance
-    leak: float = 1e-3  # pull towards the identity per tick
+    leak: float = 1e-4  # pull towards the identity per tick
     handover: float = 0.02  # smoothing of mocap − estimate per observed tick
     workspace_mm: float = 120.0  # mocap frames outside this radius are dropped
 
@@ -72,24 +73,22 @@ class TipFeedback:
         self.setting = setting
         self.tuning = tuning or FeedbackTuning()
         self.mocap_timeout_ticks = mocap_timeout_ticks
-        self.period_s = period_s
         self._jump_ticks = max(1, round(JUMP_WINDOW_S / period_s))
         self.mocap_accepted = 0
         self.mocap_dropped: dict[str, int] = {"non-finite": 0, "workspace": 0, "jump": 0}
-        self._prior = np.zeros((5, 2))
+        self._prior = np.zeros((3, 2))
         self._prior[0, 0] = self._prior[1, 1] = 1.0
         self.theta = self._prior.copy()
         self._t = self.theta.ravel().tolist()  # the same, as floats for `aim`
-        self.cov = np.eye(5) * self.tuning.prior
-        self._q = np.eye(5) * self.tuning.process
+        self.cov = np.eye(3) * self.tuning.prior
+        self._q = np.eye(3) * self.tuning.process
         self._keep = 1.0 - self.tuning.leak
         self._pull = self._prior * self.tuning.leak
-        self._aims = np.zeros((_HISTORY, 5))  # regressor rows by aim tick
+        self._aims = np.zeros((_HISTORY, 3))  # regressor rows by aim tick
         self._aimed = np.full(_HISTORY, -1, dtype=np.int64)  # which tick each row is for
         self._clipped = np.zeros(_HISTORY, dtype=bool)
         self._est = np.zeros((_HISTORY, 2))
         self._est_tick = np.full(_HISTORY, -1, dtype=np.int64)
-        self._previous: tuple[float, float] | None = None
         self._mocap_at = -(1 << 62)  # tick of arrival of the last accepted frame
         self._now = 0  # the newest tick seen
         self._mocap_last = np.zeros(2)
@@ -111,7 +110,6 @@ class TipFeedback:
 
     def reset(self) -> None:
         """A pause or a gap: the aims no longer continue; what was learned of the tail stays."""
-        self._previous = None
         self._aimed.fill(-1)
         self._est_tick.fill(-1)
 
@@ -122,18 +120,11 @@ class TipFeedback:
         calls, and this runs on the tick before the valve write.
         """
         ty, tz = float(target[0]), float(target[1])
-        if self._previous is None:
-            vy = vz = 0.0
-        else:
-            vy = (ty - self._previous[0]) / self.period_s
-            vz = (tz - self._previous[1]) / self.period_s
-        self._previous = (ty, tz)
         cy, cz = ty, tz
         if self.source != "off":
-            # theta rows are the regressors (c_y, c_z, Ṫ_y, Ṫ_z, 1), columns the outputs.
-            a00, a10, a01, a11, b00, b10, b01, b11, o0, o1 = self._t
-            ry = ty - b00 * vy - b01 * vz - o0 * _SCALE
-            rz = tz - b10 * vy - b11 * vz - o1 * _SCALE
+            # theta rows are the regressors (c_y, c_z, 1), its columns the outputs (y, z).
+            a00, a10, a01, a11, o0, o1 = self._t
+            ry, rz = ty - o0 * _SCALE, tz - o1 * _SCALE
             det = a00 * a11 - a01 * a10
             if det > 0.1:  # an inversion that would amplify tenfold is not trusted
                 cy, cz = (a11 * ry - a01 * rz) / det, (a00 * rz - a10 * ry) / det
@@ -142,7 +133,7 @@ class TipFeedback:
                 k = self.tuning.max_mm / size
                 cy, cz = ty + (cy - ty) * k, tz + (cz - tz) * k
         row = tick % _HISTORY
-        self._aims[row] = (cy / _SCALE, cz / _SCALE, vy / _SCALE, vz / _SCALE, 1.0)
+        self._aims[row] = (cy / _SCALE, cz / _SCALE, 1.0)
         self._aimed[row] = tick
         self._clipped[row] = False
         return np.array((cy, cz))
@@ -209,8 +200,7 @@ class TipFeedback:
         """For `tailctl status`: the model and the mocap counts."""
         return {
             "gain": np.round(self.theta[0:2].T, 3).tolist(),
-            "lead": np.round(self.theta[2:4].T, 3).tolist(),
-            "offset_mm": np.round(self.theta[4] * _SCALE, 2).tolist(),
+            "offset_mm": np.round(self.theta[2] * _SCALE, 2).tolist(),
             "handover_mm": np.round(self._offset, 2).tolist(),
             "mocap_accepted": self.mocap_accepted,
             "mocap_dropped": dict(self.mocap_dropped),
