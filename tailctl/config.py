@@ -132,7 +132,8 @@ class SensorsConfig:
     # Outside [fault_low, fault_high]·Vs the SSC output means a wiring or sensor fault.
     fault_low: float = span(0.0, 0.5, "fraction of Vs", default=0.05)
     fault_high: float = span(0.5, 1.0, "fraction of Vs", default=0.95)
-    # This many identical consecutive codes on a channel = a frozen reading.
+    # This many identical consecutive frames (all 8 inputs) from one ADC = it stopped
+    # converting. A single quiet channel repeating its code at rest is healthy.
     frozen_samples: int = span(2, 100_000, "samples", default=100)
     calibration_file: str | None = None
     ambient_kpa: float = span(50.0, 120.0, "kPa", default=101.325)
@@ -171,10 +172,23 @@ class ControlConfig:
 
 @dataclass(frozen=True)
 class SafetyConfig:
+    # HOLD this long after the newest input's plan ran out (its last row's tick); for
+    # one-row input that is the age of the newest datagram.
     stale_hold_ms: float = span(1.0, 60_000.0, "ms", default=60.0)
     stale_safe_s: float = span(0.01, 3_600.0, "s", default=2.0)
     overrun_streak: int = span(1, 10_000, "ticks", default=5)
     bus_error_ticks: int = span(1, 1_000, "ticks", default=2)
+    # Valves must move their chamber (`tailctl.control.plausibility`): a valve open for
+    # verify_ms must change its sensor's reading by verify_kpa, judged only while the reading
+    # is verify_headroom_kpa or more from the source (supply_kpa / vacuum_kpa) and at most
+    # verify_max_open valves share that manifold (more, and its pressure sags towards the
+    # chambers: a slow or even reversed change is then plumbing, not a fault).
+    verify_ms: float = span(40.0, 60_000.0, "ms", default=1_000.0)
+    verify_kpa: float = span(0.5, 100.0, "kPa", default=3.0)
+    verify_headroom_kpa: float = span(1.0, 200.0, "kPa", default=10.0)
+    verify_max_open: int = span(1, 10, "valves", default=2)
+    supply_kpa: float = span(0.0, 1_000.0, "kPa", default=160.0)
+    vacuum_kpa: float = span(0.0, 1_000.0, "kPa", default=40.0)
 
 
 @dataclass(frozen=True)
@@ -199,6 +213,11 @@ class NetConfig:
     # newest from the same host are replays whatever the port.
     sender_timeout_s: float = span(0.1, 3_600.0, "s", default=5.0)
     replay_window_ms: float = span(10.0, 60_000.0, "ms", default=1_000.0)
+    # A sender restarted within sender_timeout_s: with a key, an authenticated stamp newer
+    # than its last with a lower seq; without, a seq more than restart_seq_window behind its
+    # last after restart_pause_s of silence (closer behind is a late datagram: stale_seq).
+    restart_pause_s: float = span(0.05, 3_600.0, "s", default=0.5)
+    restart_seq_window: int = span(1, 2**30, "datagrams", default=64)
     # Target history kept for PPC (paper: 100 samples).
     history_samples: int = span(100, 100_000, "samples", default=100)
 
@@ -388,6 +407,14 @@ def _validate(cfg: Config) -> None:
         )
     if len(cfg.mount.com_to_root_mm) != 3 or len(cfg.mount.root_to_tip_mm) != 3:
         raise ConfigError("mount", "com_to_root_mm and root_to_tip_mm are [x, y, z] in mm")
+    sf = cfg.safety
+    if sf.vacuum_kpa + 2 * sf.verify_headroom_kpa >= sf.supply_kpa:
+        raise ConfigError(
+            "safety.vacuum_kpa",
+            f"{sf.vacuum_kpa:g} kPa leaves no pressure to verify valves in: it must be more than "
+            f"2 × verify_headroom_kpa ({sf.verify_headroom_kpa:g}) below supply_kpa "
+            f"{sf.supply_kpa:g}",
+        )
     _validate_net(cfg.net)
 
 

@@ -149,6 +149,12 @@ class Inputs:
         self.input_at = now
         return True
 
+    def plan_until(self, period: float) -> float | None:
+        """When the newest chunk's last row is due (arrival + rows − 1 ticks): the plan
+        that bridges lost datagrams until then."""
+        chunk = self.targets if self.mode == "target" else self.pressure
+        return None if chunk is None else chunk.at + (len(chunk.rows) - 1) * period
+
     def put_command(self, command: Command, now: float) -> None:
         if len(self.commands) >= MAX_QUEUED_COMMANDS:  # a flood between two ticks
             self.refused["command_queue_full"] += 1
@@ -273,6 +279,8 @@ class Daemon:
             sensor_faults=() if reading is None else reading.faults,
             read_error=read_error,
             input_at=self.inputs.input_at,
+            plan_until=self.inputs.plan_until(self.period),
+            valves=self.hw.valves.bits,
             overrun_streak=self.loop.streak,
         )
         state = sup.supervise(now, health)
@@ -702,6 +710,10 @@ class Runtime:
             "refused": dict(d.inputs.refused),
             "ppc": d.inputs.ppc_unavailable or "ready",
             "trips": d.supervisor.trips,
+            "gaps": {
+                "bridged": d.supervisor.gaps_bridged,
+                "longest_ms": round(d.supervisor.longest_gap_s * 1000, 1),
+            },
             "publish_errors": d.publish_errors,
             "sched": self.loop_thread.sched,
             "transitions": [

@@ -125,13 +125,22 @@ def test_pressure_sensor_faults() -> None:
     faults = sensor.convert(volts).faults
     assert any(f.startswith("sensor 3 out of range: 0.100 V") for f in faults)
     assert any(f.startswith("sensor 9 out of range: 4.900 V") for f in faults)
-    fresh = PressureSensor(cfg)
+    # One channel that never moves (a quiet sensor at rest) is healthy; a whole frame that
+    # stops moving is an ADC that stopped converting.
+    fresh = PressureSensor(cfg, adc_names=["ADC-A", "ADC-B"])
     steady = np.full((2, 8), 1.5)
     for i in range(cfg.frozen_samples):
         jitter = steady + (np.arange(1, 17).reshape(2, 8) * 1e-4 * (i % 2))
         jitter[0, 6] = 1.5  # channel 6 never moves
+        jitter[1] = 1.5  # the second ADC returns the same frame every time
         reading = fresh.convert(jitter)
-    assert reading.faults == (f"sensor 6 frozen at 1.5000 V for {cfg.frozen_samples} samples",)
+        if i < cfg.frozen_samples - 1:
+            assert reading.faults == ()
+    assert reading.faults == (
+        f"ADC-B stopped converting: the same frame for {cfg.frozen_samples} samples (sensors 8, 9)",
+    )
+    jitter[1, 5] += 1e-4  # it converts again: healthy at once
+    assert fresh.convert(jitter).faults == ()
 
 
 def test_zero_calibration_refuses_channels_off_ambient() -> None:

@@ -57,10 +57,40 @@ def test_seq_duplicate_and_stale_are_dropped_per_sender_and_wrap_is_tolerated() 
 
 
 def test_silent_sender_is_forgotten_so_a_restart_with_fresh_seq_is_accepted() -> None:
-    g = gate(sender_timeout_s=2.0)
+    g = gate(sender_timeout_s=2.0, restart_pause_s=10.0)
     assert g.check(target(1000), ME, 0.0) is not None
     assert g.check(target(1), ME, 1.0) is None  # still within the timeout
     assert g.check(target(1), ME, 3.5) is not None
+    assert g.restarts == 0  # forgotten, not recognised as a restart
+
+
+def test_unsigned_restart_after_a_pause_is_accepted_and_counted() -> None:
+    g = gate(restart_pause_s=0.5, restart_seq_window=64)
+    for i, seq in enumerate(range(5000, 5100)):
+        assert g.check(target(seq), ME, i * 0.02) is not None
+    # A datagram delayed on the way: just behind, during the stream → stale.
+    assert g.check(target(5090), ME, 2.01) is None
+    # The program restarts within 0.5 s: its fresh seq is still taken for a late datagram.
+    assert g.check(target(1), ME, 2.3) is None
+    assert g.dropped["stale_seq"] == 2 and g.restarts == 0
+    # After 0.5 s of silence a seq far behind is a restart: accepted, counted, and the
+    # new program's sequence rules from then on.
+    assert g.check(target(1), ME, 2.6) is not None
+    assert g.restarts == 1 and g.counters()["restarts"] == 1
+    assert g.check(target(2), ME, 2.62) is not None
+    assert g.check(target(2), ME, 2.64) is None  # a repeat is still a duplicate
+    assert g.dropped["duplicate_seq"] == 1
+
+
+def test_unsigned_replay_of_a_recent_datagram_after_a_pause_is_still_rejected() -> None:
+    g = gate(restart_pause_s=0.5, restart_seq_window=64)
+    for i, seq in enumerate(range(1, 200)):
+        assert g.check(target(seq), ME, i * 0.02) is not None
+    # Replayed after a pause: the last datagram (duplicate) and one within the window.
+    assert g.check(target(199), ME, 10.0 - 6.0) is None
+    assert g.check(target(150), ME, 4.5) is None
+    assert g.dropped["duplicate_seq"] == 1 and g.dropped["stale_seq"] == 1
+    assert g.restarts == 0
 
 
 def test_rejected_datagram_does_not_advance_seq() -> None:
@@ -149,6 +179,41 @@ class TestWithKey:
         assert g.check(last, ME, 0.0) is not None
         assert g.check(last, ("127.0.0.1", 50002), 3600.0) is None
         assert only_drop(g) == "replay"
+
+    def test_restart_with_a_newer_stamp_is_accepted_at_once(self) -> None:
+        g = self.make()
+        for i in range(50):
+            first = target(1000 + i, key=KEY, stamp=5_000_000 + i * 20_000)
+            assert g.check(first, ME, i * 0.02) is not None
+        # The quadruped node restarts 100 ms later from the same port with seq 1: its stamp
+        # is authenticated and newer, so no pause is needed.
+        restarted = target(1, key=KEY, stamp=6_080_000)
+        assert g.check(restarted, ME, 1.08) is not None
+        assert g.restarts == 1
+        assert g.check(target(2, key=KEY, stamp=6_100_000), ME, 1.1) is not None
+        assert g.total_dropped == 0
+
+    def test_replays_stay_rejected_with_restarts_recognised(self) -> None:
+        g = self.make()
+        old = [target(1000 + i, key=KEY, stamp=5_000_000 + i * 20_000) for i in range(50)]
+        for i, datagram in enumerate(old):
+            assert g.check(datagram, ME, i * 0.02) is not None
+        # Replayed at once (lower seq, an older stamp): the same tag → replay.
+        assert g.check(old[10], ME, 1.0) is None
+        assert only_drop(g) == "replay"
+        # A forged "restart" (lower seq, newer stamp) without the key fails its tag.
+        assert g.check(target(1, key=b"x" * 32, stamp=9_000_000), ME, 1.1) is None
+        assert g.dropped["bad_tag"] == 1
+        # Replayed after a genuine restart (a higher seq than the new program's, an older
+        # stamp): still a replay, and not taken for another restart.
+        assert g.check(target(1, key=KEY, stamp=6_000_000), ME, 1.2) is not None
+        assert g.restarts == 1
+        assert g.check(old[-1], ME, 1.3) is None
+        assert g.dropped["replay"] == 2 and g.restarts == 1
+        # The same replay once its tag has aged out of the window: caught by its stamp.
+        assert g.check(target(2, key=KEY, stamp=8_000_000), ME, 1.4) is not None
+        assert g.check(old[-1], ME, 1.5) is None
+        assert g.dropped["stale_stamp"] == 1
 
     def test_off_allow_list_is_rejected_even_when_signed(self) -> None:
         g = self.make()

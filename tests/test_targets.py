@@ -55,7 +55,18 @@ def test_lookahead_is_the_plan_after_the_current_tick() -> None:
     buf.advance(100)
     assert buf.lookahead(10)[:, 0].tolist() == list(range(1, 11))
     buf.advance(108)
-    assert buf.lookahead(5)[:, 0].tolist() == [9.0, 10.0, 11.0, 11.0, 11.0]
+    # Past the plan's end the look-ahead continues its last step (a lost datagram must not
+    # shorten how far ahead the PPC aims) ...
+    assert buf.lookahead(5)[:, 0].tolist() == [9.0, 10.0, 11.0, 12.0, 13.0]
+    buf.advance(111)
+    assert buf.lookahead(3)[:, 0].tolist() == [12.0, 13.0, 14.0]
+    # ... but only while the current tick is inside the plan: after it, the last sample.
+    buf.advance(112)
+    assert buf.current[0] == 11.0 and buf.lookahead(3)[:, 0].tolist() == [11.0] * 3
+    # A one-sample plan has no step to continue.
+    buf.push(200, np.array([[5.0, 1.0]]))
+    buf.advance(200)
+    assert buf.lookahead(2).tolist() == [[5.0, 1.0], [5.0, 1.0]]
 
 
 def test_pressure_chunks_use_the_same_buffer_with_width_ten() -> None:
@@ -90,7 +101,8 @@ def test_per_tick_path_allocates_nothing_that_grows() -> None:
     tracemalloc.start()
     before = tracemalloc.take_snapshot()
     for t in range(200, 5200):
-        buf.push(t, chunk)
+        if t % 7:  # some chunks lost: the look-ahead runs past the plan
+            buf.push(t, chunk)
         buf.advance(t)
         buf.history()
         buf.lookahead(10)

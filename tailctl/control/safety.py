@@ -6,6 +6,12 @@ while already SAFE only count. Only an explicit COMMAND ``resume`` leaves SAFE (
 VENT) for RUN. Each transition carries its reason, goes to the ``on_transition`` callback (the
 daemon logs it off the tick thread) and is kept in ``transitions`` for telemetry.
 
+Stale input is judged by the plan, not by the age of the newest datagram: a chunk of n rows
+covers n ticks, so lost datagrams are bridged by what is buffered, and RUN → HOLD comes
+``safety.stale_hold_ms`` after the newest chunk's last row was due (for one-row input, that
+long after it arrived). ``gaps_bridged`` counts input gaps longer than that margin that the
+plan covered; ``longest_gap_s`` is the longest of them.
+
 The supervisor owns no clock and no I/O: every call gets ``now`` (monotonic seconds), so the
 same code runs in real time and in a lock-step simulation.
 """
@@ -20,6 +26,7 @@ from enum import IntEnum
 import numpy as np
 
 from tailctl.config import LimitsConfig, SafetyConfig
+from tailctl.control.plausibility import ValveResponseCheck
 from tailctl.net.protocol import Command  # the COMMAND payload codes of DESIGN §4
 
 __all__ = ["Command", "State", "Supervisor", "TickHealth", "Transition"]
@@ -50,6 +57,8 @@ class TickHealth:
     sensor_faults: tuple[str, ...] = ()
     read_error: str | None = None
     input_at: float | None = None  # arrival of the newest accepted set-point source sample
+    plan_until: float | None = None  # when that input's last row is due (None: = input_at)
+    valves: int = 0  # valve bits written last tick (bit k inflate k, bit 10 + k deflate k)
     overrun_streak: int = 0
 
 
@@ -72,6 +81,10 @@ class Supervisor:
         self._bus_errors = 0
         self._bus_error_at: float | None = None
         self._fresh_from = 0.0  # input older than this does not count as fresh
+        self._response = ValveResponseCheck(safety)
+        self._last_input: float | None = None
+        self.gaps_bridged = 0
+        self.longest_gap_s = 0.0
 
     # ------------------------------------------------------------------ transitions
 
@@ -141,22 +154,43 @@ class Supervisor:
                     f"over-pressure: channel {k} at {health.kpa[k]:.1f} kPa "
                     f"> limit {self.limits.max_kpa:g} kPa",
                 )
-            if health.sensor_faults:
-                self.trip(now, "sensor fault: " + "; ".join(health.sensor_faults))
+            faults = health.sensor_faults + self._response.check(now, health.kpa, health.valves)
+            if faults:
+                self.trip(now, "sensor fault: " + "; ".join(faults))
         if health.overrun_streak >= self.cfg.overrun_streak:
             self.trip(now, f"tick overrun streak: {health.overrun_streak} deadlines missed")
-        self._check_staleness(now, health.input_at)
+        self._check_staleness(now, health.input_at, health.plan_until)
         return self.state
 
-    def _check_staleness(self, now: float, input_at: float | None) -> None:
-        fresh_at = self._fresh_from if input_at is None else max(input_at, self._fresh_from)
-        age = now - fresh_at
-        if self.state is State.RUN and age > self.cfg.stale_hold_ms / 1000.0:
+    def _check_staleness(self, now: float, input_at: float | None, until: float | None) -> None:
+        # Input from before the resume does not count, however long its plan.
+        seen, end = self._fresh_from, self._fresh_from
+        if input_at is not None and input_at >= self._fresh_from:
+            if input_at != self._last_input:
+                self._count_gap(input_at)
+            seen, end = input_at, input_at if until is None else until
+        starved = now - end  # time past the last planned row
+        if self.state is State.RUN and starved > self.cfg.stale_hold_ms / 1000.0:
             self._stale_hold = True
-            self._enter(now, State.HOLD, f"targets stale: none for {age * 1000:.0f} ms")
+            self._enter(
+                now,
+                State.HOLD,
+                f"targets stale: plan ran out {starved * 1000:.0f} ms ago, "
+                f"none for {(now - seen) * 1000:.0f} ms",
+            )
         elif self.state is State.HOLD and self._stale_hold:
             if input_at is not None and input_at > self.since:
                 self._stale_hold = False
                 self._enter(now, State.RUN, "targets fresh again")
             elif now - self.since > self.cfg.stale_safe_s:
-                self.trip(now, f"targets stale: none for {age:.2f} s")
+                self.trip(now, f"targets stale: none for {now - seen:.2f} s")
+
+    def _count_gap(self, input_at: float) -> None:
+        """A new input in RUN after a gap the old age rule would have held on: bridged."""
+        last, self._last_input = self._last_input, input_at
+        if self.state is not State.RUN or last is None or last < self._fresh_from:
+            return
+        gap = input_at - last
+        if gap > self.cfg.stale_hold_ms / 1000.0:
+            self.gaps_bridged += 1
+            self.longest_gap_s = max(self.longest_gap_s, gap)

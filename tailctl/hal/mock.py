@@ -148,7 +148,9 @@ class MockAD7606:
 
     A CONVST rising edge samples all inputs and holds BUSY high for the conversion time; a
     serial read clocks out V1…V8 big-endian. With ``external_convst`` the chip is clocked from
-    outside the Pi, so every read finds a fresh conversion.
+    outside the Pi, so every read finds a fresh conversion. ``noise_v`` is the conversion
+    noise (rms volts; `lsb_v` for LSB), ``stopped`` a chip that no longer converts and hands
+    out its last frame on every read.
     """
 
     CONVERSION_S = 4e-6
@@ -166,10 +168,15 @@ class MockAD7606:
         self.inputs = np.zeros(8)
         self.noise_v = 0.0
         self.rng = np.random.default_rng(0)
+        self.stopped = False
         self.conversions = 0
         self._codes = np.zeros(8, dtype=np.int64)
         self._busy_until = 0.0
         self._clock = clock
+
+    @property
+    def lsb_v(self) -> float:
+        return self.range_v / 32768.0
 
     def set_input_volts(self, channel: int, volts: float) -> None:
         self.inputs[channel] = volts
@@ -183,6 +190,8 @@ class MockAD7606:
 
     def convst(self) -> None:
         """A rising edge on CONVST: sample every input now."""
+        if self.stopped:
+            return
         sampled = self.inputs
         if self.noise_v:
             sampled = sampled + self.rng.normal(0.0, self.noise_v, 8)

@@ -1,8 +1,15 @@
 """Honeywell SSC pressure sensors: volts → kPa, zero calibration, fault detection.
 
 Ratiometric transfer function: Vout = Vs · (0.8 · P / P_fs + 0.10). Outside a band of the
-supply (default 5–95 % of Vs) the reading is a wiring or sensor fault, not a pressure; a
-channel whose code does not move for many samples is frozen (a dead ADC or a stuck line).
+supply (default 5–95 % of Vs) the reading is a wiring or sensor fault, not a pressure.
+
+A quiet channel repeating its code is healthy: an AD7606 with oversampling and an RC filter
+has ~0.2 LSB rms of noise, so at rest most consecutive codes are bit-identical. An ADC whose
+whole frame (all 8 inputs, connected or not) repeats for ``sensors.frozen_samples`` samples
+has stopped converting and hands out its last result: at 0.2 LSB noise the chance that all
+8 inputs stand still for 100 samples in a row by luck is ~2e-9 even with every input
+centred on a code, and far less otherwise. A sensor that stands still while its valve is
+open is caught by `tailctl.control.plausibility` instead.
 """
 
 from __future__ import annotations
@@ -82,17 +89,28 @@ def write_offsets(path: Path, offsets: np.ndarray, ambient_kpa: float) -> None:
 
 
 class PressureSensor:
-    """The 10 channel sensors, as wired by `sensors.map` onto the ADC devices."""
+    """The 10 channel sensors, as wired by `sensors.map` onto the ADC devices.
 
-    def __init__(self, cfg: SensorsConfig, offsets_kpa: np.ndarray | None = None) -> None:
+    ``adc_names`` name the devices in fault messages (default ``AD7606 #i``).
+    """
+
+    def __init__(
+        self,
+        cfg: SensorsConfig,
+        offsets_kpa: np.ndarray | None = None,
+        adc_names: list[str] | None = None,
+    ) -> None:
         self.cfg = cfg
         self.offsets = np.zeros(N_CHANNELS) if offsets_kpa is None else np.asarray(offsets_kpa)
         self._device = np.array([c.device for c in cfg.map])
         self._channel = np.array([c.channel for c in cfg.map])
         self._low = cfg.fault_low * cfg.supply_v
         self._high = cfg.fault_high * cfg.supply_v
-        self._last = np.full(N_CHANNELS, np.nan)
-        self._repeats = np.zeros(N_CHANNELS, dtype=np.int64)
+        devices = int(self._device.max()) + 1
+        self._names = adc_names or [f"AD7606 #{i}" for i in range(devices)]
+        self._channels_of = [np.flatnonzero(self._device == i).tolist() for i in range(devices)]
+        self._last: np.ndarray | None = None
+        self._repeats = np.zeros(devices, dtype=np.int64)
 
     def channel_volts(self, volts_by_device: np.ndarray) -> np.ndarray:
         return volts_by_device[self._device, self._channel]
@@ -100,17 +118,24 @@ class PressureSensor:
     def convert(self, volts_by_device: np.ndarray) -> PressureReading:
         volts = self.channel_volts(volts_by_device)
         kpa = ssc_kpa(volts, self.cfg.supply_v, self.cfg.full_scale_kpa) - self.offsets
-        same = volts == self._last
-        self._repeats = np.where(same, self._repeats + 1, 0)
-        self._last = volts
         faults: list[str] = []
         for k in np.flatnonzero((volts < self._low) | (volts > self._high)):
             faults.append(
                 f"sensor {k} out of range: {volts[k]:.3f} V "
                 f"(valid {self._low:.2f}..{self._high:.2f} V)"
             )
-        for k in np.flatnonzero(self._repeats >= self.cfg.frozen_samples - 1):
+        frames = volts_by_device[: len(self._repeats)]
+        if self._last is None or self._last.shape != frames.shape:
+            self._last = frames.copy()
+        else:
+            same = (frames == self._last).all(axis=1)
+            self._repeats[same] += 1
+            self._repeats[~same] = 0
+            self._last[:] = frames
+        for i in np.flatnonzero(self._repeats >= self.cfg.frozen_samples - 1):
+            sensors = ", ".join(str(k) for k in self._channels_of[i])
             faults.append(
-                f"sensor {k} frozen at {volts[k]:.4f} V for {self._repeats[k] + 1} samples"
+                f"{self._names[i]} stopped converting: the same frame for "
+                f"{self._repeats[i] + 1} samples (sensors {sensors})"
             )
         return PressureReading(kpa=kpa, volts=volts, faults=tuple(faults))

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tailctl.config import Config, LineConfig
+from tailctl.config import N_CHANNELS, Config, LineConfig
 from tailctl.hal.ad7606 import AD7606
 from tailctl.hal.bus import I2CBus, SPIBus
 from tailctl.hal.closing import Closing
@@ -38,17 +38,27 @@ def expander_addresses(cfg: Config) -> list[int]:
 
 @dataclass
 class MockBuses:
-    """The emulated chips of one rig, for a twin or a test to drive and inspect."""
+    """The emulated chips of one rig, for a twin or a test to drive and inspect.
+
+    The sensors sit in front of the ADC inputs: ``sensor_offsets_kpa`` is each one's zero
+    error, and a channel in ``stuck_kpa`` outputs that pressure whatever its chamber does
+    (a stuck sensor, or one whose line is blocked).
+    """
 
     i2c: MockI2CBus
     spi: list[MockSPIBus]
     expanders: dict[int, MockPCF8575]
     adcs: list[MockAD7606]
     lines: dict[str, MockLine] = field(default_factory=dict)
+    sensor_offsets_kpa: np.ndarray = field(default_factory=lambda: np.zeros(N_CHANNELS))
+    stuck_kpa: dict[int, float] = field(default_factory=dict)
 
     def set_sensor_kpa(self, cfg: Config, kpa: np.ndarray) -> None:
         """Drive each channel's ADC input with the SSC output for ``kpa``."""
-        volts = ssc_volts(kpa, cfg.sensors.supply_v, cfg.sensors.full_scale_kpa)
+        seen = np.asarray(kpa, dtype=float) + self.sensor_offsets_kpa
+        for k, stuck in self.stuck_kpa.items():
+            seen[k] = stuck
+        volts = ssc_volts(seen, cfg.sensors.supply_v, cfg.sensors.full_scale_kpa)
         for k, ch in enumerate(cfg.sensors.map):
             self.adcs[ch.device].inputs[ch.channel] = volts[k]
 
@@ -154,7 +164,8 @@ class Hardware(Closing):
         offsets = None
         if cfg.sensors.calibration_file:
             offsets = load_offsets(cfg.resolve(cfg.sensors.calibration_file))
-        self.sensors = PressureSensor(cfg.sensors, offsets)
+        names = [f"AD7606 on spidev{d.bus}.{d.cs}" for d in cfg.adc.devices]
+        self.sensors = PressureSensor(cfg.sensors, offsets, names)
         self._open = False
         self._closed = False
 

@@ -11,7 +11,11 @@ order, cheapest and most hostile first:
    ``net.replay_window_ms`` older than the newest accepted from the same host →
    ``stale_stamp``; a tag seen within the window → ``replay``;
 5. seq per sender (host, port): equal → ``duplicate_seq``, older in u32 serial order (wrap
-   tolerated) → ``stale_seq``; a sender silent for ``net.sender_timeout_s`` starts afresh;
+   tolerated) → ``stale_seq``; a sender silent for ``net.sender_timeout_s`` starts afresh,
+   and a restarted one is recognised sooner (counted in ``restarts``): with a key, by an
+   authenticated stamp newer than its last; without, by a seq more than
+   ``net.restart_seq_window`` behind after ``net.restart_pause_s`` of silence (a replay of
+   an older datagram has an older stamp, a late one a seq just behind: both stay dropped);
 6. values: floats finite (decode), TARGET/MOCAP inside ``net.workspace_radius_mm`` →
    ``out_of_workspace``, PRESSURE inside ``limits`` → ``out_of_limits``, TORSO angles within
    ``net.torso_limit_deg`` → ``out_of_range``.
@@ -62,6 +66,7 @@ Address = tuple[str, int]
 class _Sender:
     seq: int
     seen: float
+    stamp: int
 
 
 @dataclass
@@ -83,10 +88,13 @@ class Gate:
         self._kpa = (limits.min_kpa, limits.max_kpa)
         self._timeout = net.sender_timeout_s
         self._window_us = int(net.replay_window_ms * 1000)
+        self._restart_pause = net.restart_pause_s
+        self._restart_window = net.restart_seq_window
         self._senders: dict[Address, _Sender] = {}
         self._hosts: dict[str, _HostStamps] = {}
         self.dropped: dict[str, int] = dict.fromkeys(DROP_REASONS, 0)
         self.accepted: dict[str, int] = {k.name: 0 for k in Kind if k not in _OUTBOUND}
+        self.restarts = 0
 
     @property
     def open(self) -> bool:
@@ -102,6 +110,7 @@ class Gate:
             "accepted": dict(self.accepted),
             "dropped": {r: n for r, n in self.dropped.items() if n},
             "dropped_total": self.total_dropped,
+            "restarts": self.restarts,
             "senders": len(self._senders),
         }
 
@@ -134,12 +143,21 @@ class Gate:
             if msg.tag in stamps.tags:
                 return "replay"
         sender = self._senders.get(source)
-        if sender is not None and now - sender.seen <= self._timeout:
-            if msg.seq == sender.seq:
-                return "duplicate_seq"
-            if not seq_newer(msg.seq, sender.seq):
-                return "stale_seq"
+        if (
+            sender is not None
+            and now - sender.seen <= self._timeout
+            and not seq_newer(msg.seq, sender.seq)
+            and not self._restarted(sender, msg, now)
+        ):
+            return "duplicate_seq" if msg.seq == sender.seq else "stale_seq"
         return self._value_reason(msg) or msg
+
+    def _restarted(self, sender: _Sender, msg: Message, now: float) -> bool:
+        """A seq not after the sender's last that still comes from a restarted program."""
+        if self.key is not None:  # the stamp is authenticated: newer means a new datagram
+            return msg.stamp_us > sender.stamp
+        behind = (sender.seq - msg.seq) % 2**32
+        return now - sender.seen >= self._restart_pause and behind > self._restart_window
 
     def _value_reason(self, msg: Message) -> str | None:
         body = msg.body
@@ -177,9 +195,11 @@ class Gate:
             if len(self._senders) >= MAX_SENDERS:
                 stalest = min(self._senders, key=lambda a: self._senders[a].seen)
                 del self._senders[stalest]
-            self._senders[source] = _Sender(msg.seq, now)
+            self._senders[source] = _Sender(msg.seq, now, msg.stamp_us)
         else:
-            sender.seq, sender.seen = msg.seq, now
+            if now - sender.seen <= self._timeout and not seq_newer(msg.seq, sender.seq):
+                self.restarts += 1
+            sender.seq, sender.seen, sender.stamp = msg.seq, now, msg.stamp_us
         if self.key is not None and msg.tag is not None:
             self._remember_stamp(source[0], msg.stamp_us, msg.tag)
 

@@ -141,12 +141,21 @@ def fk_sim(models: Models, case: Case, mode: str, ik: str = "ik", ppc: Config | 
 
 
 def closed_loop(
-    cfg: Config, models: Models, case: Case, mode: str, ik: str = "ik", seed: int = 0
+    cfg: Config,
+    models: Models,
+    case: Case,
+    mode: str,
+    ik: str = "ik",
+    seed: int = 0,
+    chunk: int = CHUNK,
+    lost: Callable[[int], bool] | None = None,
 ) -> Run:
     """Run the daemon in lock-step against a fresh twin, a TARGET chunk every tick.
 
-    The chunks carry the next `CHUNK` targets, as a client streaming the trajectory would;
-    the achieved point of tick i is the twin's tip when tick i starts.
+    The chunks carry the next ``chunk`` targets, as a client streaming the trajectory would;
+    the achieved point of tick i is the twin's tip when tick i starts. ``lost(i)`` true
+    means tick i's chunk never arrives (a lossy link): the daemon must follow the plan it
+    has buffered, and leaving RUN is an error either way.
     """
     from tailctl.control.safety import Command, State
     from tailctl.daemon import Daemon, LockStep
@@ -154,9 +163,9 @@ def closed_loop(
 
     pipeline = _pipeline(models, mode, ik, cfg)
     p = plan(case)
-    padded = np.concatenate((p.targets, np.repeat(p.targets[-1:], CHUNK, axis=0)))
-    if pipeline.lookahead >= CHUNK:
-        raise ValueError(f"look-ahead {pipeline.lookahead} needs chunks longer than {CHUNK}")
+    padded = np.concatenate((p.targets, np.repeat(p.targets[-1:], chunk, axis=0)))
+    if pipeline.lookahead >= chunk:
+        raise ValueError(f"look-ahead {pipeline.lookahead} needs chunks longer than {chunk}")
     achieved = np.empty_like(p.targets)
     with SimRig(cfg, seed=seed) as rig:
         daemon = Daemon(rig.cfg, rig.hardware, pipeline=pipeline)
@@ -164,7 +173,8 @@ def closed_loop(
         daemon.inputs.put_command(Command.RESUME, steps.now)
         for i in range(len(p.targets)):
             achieved[i] = rig.twin.tip_mm
-            daemon.inputs.put_targets(padded[i : i + CHUNK], steps.now, seq=i)
+            if lost is None or not lost(i):
+                daemon.inputs.put_targets(padded[i : i + chunk], steps.now, seq=i)
             record = steps.tick()
             if record.state is not State.RUN:
                 raise RuntimeError(

@@ -1,0 +1,351 @@
+"""Soak: the daemon on the twin in wall clock for ``--minutes N`` under a hostile network.
+
+``.venv/bin/python tests/bench/soak.py --minutes 30`` runs the real `Runtime` (UDP server,
+deadline loop, telemetry, recorder) on the twin behind the mock buses with the shipped PPC
+models, and at the same time:
+
+* a quadruped stand-in streams a 60 mm circle at 75 mm/s as TARGET chunks of 10 samples
+  every 20 ms over a lossy link (`lossy.LossyLink`: a 4-datagram burst once a second plus
+  5 % at random; the lost datagrams use up their seq like real ones);
+* every 100th I²C transfer is NACKed (1 %), which the expander driver's retries absorb;
+* a second sender fuzzes the port with malformed, mis-sized, non-finite, out-of-range and
+  outbound-kind datagrams (never a valid command: it must all be dropped and counted);
+* a telemetry subscriber keeps its lease and counts frames;
+* the recorder writes every tick to a temporary folder.
+
+It prints a progress line per minute and then the figures: tick lateness p50/p99/max,
+overruns and the longest overrun streak, RSS at start (after a warm-up) and end, drops by
+reason, HOLD/SAFE transitions with reasons, gaps bridged, telemetry frames and how complete
+the recording is. A benchmark, not a CI test: it asserts nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import socket
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tailctl.config import load, with_backend
+from tailctl.control.safety import Command, State, Transition
+from tailctl.daemon import Runtime, TickRecord, recording_header
+from tailctl.net.client import TailClient
+from tailctl.net.protocol import HEADER, MAGIC, Kind, encode_command, encode_samples
+from tailctl.ppc import trajectories
+from tailctl.ppc.pipeline import pipeline_from_config
+from tailctl.sim import SimRig, WallClockRunner
+from tailctl.telemetry import logs
+from tailctl.telemetry.recorder import Recorder, read_recording
+from tailctl.telemetry.sdnotify import Notifier
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/: the shared link model
+from lossy import LossyLink
+
+CHUNK = 10
+STOP = "soak done"
+WARMUP_S = 30.0
+
+
+def rss_mb() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return math.nan
+
+
+def stamp() -> int:
+    return time.time_ns() // 1000
+
+
+class SoakRuntime(Runtime):
+    """The daemon's runtime, also keeping every transition and each tick's lateness."""
+
+    def __init__(self, *args: Any, ticks: int, **kw: Any) -> None:
+        super().__init__(*args, **kw)
+        self.transitions: list[Transition] = []
+        self.lateness = np.full(ticks, np.nan)
+        self.longest_streak = 0
+        publish = self.daemon.on_tick
+        assert publish is not None
+
+        def on_tick(record: TickRecord) -> None:
+            publish(record)
+            loop = self.daemon.loop
+            if record.tick <= len(self.lateness):
+                self.lateness[record.tick - 1] = loop.last_lateness_s
+            self.longest_streak = max(self.longest_streak, loop.streak)
+
+        self.daemon.on_tick = on_tick
+
+    def _on_transition(self, tr: Transition) -> None:
+        super()._on_transition(tr)
+        self.transitions.append(tr)
+
+
+class Quadruped(threading.Thread):
+    """TARGET chunks of the circle on 20 ms deadlines, through the lossy link."""
+
+    def __init__(self, address: tuple[str, int], stop: threading.Event, seed: int) -> None:
+        super().__init__(name="soak-quadruped", daemon=True)
+        self.address, self.stop_event = address, stop
+        self.path = trajectories.circle(radius_mm=60.0, speed_mm_s=75.0)
+        self.link = LossyLink(seed)
+        self.sent = 0
+
+    def run(self) -> None:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            seq = 1
+            sock.sendto(encode_command(Command.RESUME, seq, stamp()), self.address)
+            deadline = time.monotonic()
+            i = 0
+            while not self.stop_event.is_set():
+                deadline += trajectories.TICK_S
+                rows = self.path[np.arange(i, i + CHUNK) % len(self.path)]
+                seq += 1
+                if not self.link.lost(i):
+                    sock.sendto(encode_samples(Kind.TARGET, rows, seq, stamp()), self.address)
+                    self.sent += 1
+                i += 1
+                self.stop_event.wait(max(0.0, deadline - time.monotonic()))
+
+
+def fuzz_datagram(rng: np.random.Generator, seq: int) -> bytes:
+    """One datagram the gate must drop: never a valid steering or command datagram."""
+    good = encode_samples(Kind.TARGET, [[10.0, 20.0]], seq, stamp())
+    how = int(rng.integers(0, 10))
+    if how == 0:
+        return rng.bytes(int(rng.integers(0, 200)))
+    if how == 1:
+        return good[: int(rng.integers(0, len(good)))]
+    if how == 2:
+        return b"XXXX" + good[4:]
+    if how == 3:
+        return good[:4] + bytes([7]) + good[5:]  # version 7
+    if how == 4:
+        return good[:5] + bytes([99]) + good[6:]  # kind 99
+    if how == 5:
+        return good + b"\x00" * 3  # size ≠ header + payload
+    if how == 6:
+        return encode_samples(Kind.TARGET, [[math.nan, 1.0]], seq, stamp())
+    if how == 7:
+        return encode_samples(Kind.TARGET, [[500.0, 0.0]], seq, stamp())  # off the workspace
+    if how == 8:
+        return encode_samples(Kind.PRESSURE, [[900.0] * 10], seq, stamp())  # beyond limits
+    header = HEADER.pack(MAGIC, 1, int(Kind.COMMAND), 1, seq, stamp())
+    return header + (77).to_bytes(4, "little")  # no such command
+
+
+class Fuzzer(threading.Thread):
+    def __init__(self, address: tuple[str, int], stop: threading.Event, seed: int) -> None:
+        super().__init__(name="soak-fuzzer", daemon=True)
+        self.address, self.stop_event = address, stop
+        self.rng = np.random.default_rng(seed + 1000)
+        self.sent = 0
+
+    def run(self) -> None:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            seq = 1
+            while not self.stop_event.wait(float(self.rng.uniform(0.005, 0.045))):
+                sock.sendto(fuzz_datagram(self.rng, seq), self.address)
+                seq += 1
+                self.sent += 1
+
+
+class Subscriber(threading.Thread):
+    """Keeps a telemetry lease and counts frames (and ticks it saw skipped)."""
+
+    def __init__(self, address: tuple[str, int], stop: threading.Event) -> None:
+        super().__init__(name="soak-subscriber", daemon=True)
+        self.address, self.stop_event = address, stop
+        self.frames = 0
+        self.missed = 0
+        self.last_tick: int | None = None
+
+    def run(self) -> None:
+        with TailClient(*self.address, timeout=1.0) as client:
+            renew = 0.0
+            while not self.stop_event.is_set():
+                now = time.monotonic()
+                if now >= renew:
+                    renew = now + client.subscribe() / 2
+                frame = client.telemetry(timeout=0.5)
+                if frame is None:
+                    continue
+                if self.last_tick is not None and frame.tick > self.last_tick + 1:
+                    self.missed += frame.tick - self.last_tick - 1
+                self.last_tick = frame.tick
+                self.frames += 1
+
+
+def soak(minutes: float, seed: int, out: Path) -> dict[str, Any]:
+    import dataclasses
+
+    cfg = with_backend(load(None), "mock")
+    cfg = dataclasses.replace(cfg, net=dataclasses.replace(cfg.net, bind="127.0.0.1", port=0))
+    seconds = minutes * 60.0
+    rss_launch = rss_mb()
+    rig = SimRig(cfg, seed=seed)
+    rig.buses.i2c.faults.nack_every = 100
+    recorder = Recorder(
+        out, recording_header(rig.cfg), chunk_s=cfg.recorder.chunk_s, rate_hz=cfg.control.rate_hz
+    )
+    runtime = SoakRuntime(
+        rig.cfg,
+        rig.hardware,
+        pipeline=pipeline_from_config(rig.cfg),
+        recorder=recorder,
+        notifier=Notifier({}),
+        ticks=int((seconds + 120) * cfg.control.rate_hz),
+    )
+    daemon = runtime.daemon
+    rig.twin.on_mocap(lambda _t, y, z: daemon.inputs.put_mocap((y, z), time.monotonic()))
+    runner = WallClockRunner(rig.twin).start()
+    stop = threading.Event()
+    figures: dict[str, Any] = {}
+
+    async def main() -> int:
+        task = asyncio.ensure_future(runtime.run())
+        while runtime.publisher is None:
+            await asyncio.sleep(0.01)
+        address = runtime.server.address
+        threads = [Quadruped(address, stop, seed), Fuzzer(address, stop, seed)]
+        threads.append(Subscriber(address, stop))
+        for th in threads:
+            th.start()
+        wall0 = time.monotonic()
+        rss_start = None
+        next_report = wall0 + 60.0
+        while (now := time.monotonic()) - wall0 < seconds:
+            await asyncio.sleep(0.5)
+            if rss_start is None and now - wall0 >= WARMUP_S:
+                rss_start = rss_mb()
+            if now >= next_report:
+                next_report += 60.0
+                lat = runtime.lateness[: daemon.ticks] * 1e6
+                print(
+                    f"{(now - wall0) / 60:5.1f} min  state {daemon.supervisor.state.name:<4} "
+                    f"ticks {daemon.ticks}  p99 {np.nanpercentile(lat, 99):.0f} µs  "
+                    f"overruns {daemon.loop.overruns}  RSS {rss_mb():.1f} MB  "
+                    f"transitions {len(runtime.transitions)}",
+                    flush=True,
+                )
+        stop.set()
+        for th in threads:
+            th.join()
+        wall = time.monotonic() - wall0
+        rss_end = rss_mb()
+        run_ticks = daemon.ticks
+        daemon.inputs.request_stop(STOP)
+        code = await task
+        quad, fuzz, sub = threads
+        assert isinstance(quad, Quadruped) and isinstance(fuzz, Fuzzer)
+        assert isinstance(sub, Subscriber)
+        lat = runtime.lateness[:run_ticks] * 1e6
+        lat = lat[np.isfinite(lat)]
+        gate = runtime.server.gate
+        t0 = runtime.transitions[0].t
+        figures.update(
+            minutes=round(wall / 60, 2),
+            ticks=daemon.ticks,
+            lateness_us={
+                "p50": round(float(np.percentile(lat, 50)), 1),
+                "p99": round(float(np.percentile(lat, 99)), 1),
+                "max": round(float(lat.max()), 1),
+            },
+            overruns=daemon.loop.overruns,
+            skipped=daemon.loop.skipped,
+            longest_overrun_streak=runtime.longest_streak,
+            rss_mb={
+                "launch": round(rss_launch, 1),
+                f"after_{WARMUP_S:g}_s": round(rss_start or math.nan, 1),
+                "end": round(rss_end, 1),
+                "growth_after_warmup": round(rss_end - (rss_start or math.nan), 2),
+            },
+            target_stream={
+                "datagrams": quad.link.lost_count + quad.sent,
+                "lost_on_link": quad.link.lost_count,
+            },
+            fuzz_sent=fuzz.sent,
+            accepted=gate.accepted,
+            dropped={r: n for r, n in gate.dropped.items() if n},
+            sender_restarts=gate.restarts,
+            i2c_transfers=rig.buses.i2c.faults.transfers,
+            i2c_nacks_injected=rig.buses.i2c.faults.transfers // rig.buses.i2c.faults.nack_every,
+            gaps={
+                "bridged": daemon.supervisor.gaps_bridged,
+                "longest_ms": round(daemon.supervisor.longest_gap_s * 1000, 1),
+            },
+            transitions=[
+                {
+                    "t": round(tr.t - t0, 2),
+                    "to": tr.new.name,
+                    "why": tr.reason,
+                }
+                for tr in runtime.transitions
+            ],
+            holds=sum(tr.new is State.HOLD for tr in runtime.transitions),
+            safes_other_than_the_stop=sum(
+                tr.new is State.SAFE and tr.reason != STOP for tr in runtime.transitions
+            ),
+            telemetry={"frames": sub.frames, "ticks_not_seen": sub.missed},
+            publish_errors=daemon.publish_errors,
+            twin_late_s=round(runner.late_s, 3),
+        )
+        return code
+
+    try:
+        code = asyncio.run(main())
+    finally:
+        recorder.close()
+        rig.hardware.close()
+        runner.stop()
+    rec = read_recording(out)
+    ticks = rec.ticks["tick"]
+    t = rec.ticks["t"]
+    expected = figures["ticks"]
+    missing = expected - len(ticks)
+    figures["recording"] = {
+        "rows": len(ticks),
+        "daemon_ticks": expected,
+        "missing_rows": int(missing),
+        "missing_s": round(missing / cfg.control.rate_hz, 3),
+        "tick_numbers_contiguous": bool(np.all(np.diff(ticks) == 1)),
+        "span_s": round(float(t[-1] - t[0]), 2) if len(t) else 0.0,
+        "mocap_rows": len(rec.mocap["t"]),
+        "error": None if recorder.error is None else str(recorder.error),
+    }
+    figures["exit_code"] = code
+    return figures
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--minutes", type=float, default=30.0)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, help="recording folder (new; default: a temp dir)")
+    parser.add_argument("--json", action="store_true", help="the figures as one JSON object")
+    args = parser.parse_args()
+    logs.configure("warning", "json")
+    with tempfile.TemporaryDirectory(prefix="tailctl-soak-") as tmp:
+        out = args.out or Path(tmp) / "recording"
+        figures = soak(args.minutes, args.seed, out)
+    logs.flush()
+    if args.json:
+        print(json.dumps(figures))
+    else:
+        for key, value in figures.items():
+            print(f"{key:24} {value}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
