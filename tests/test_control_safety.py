@@ -130,3 +130,29 @@ def test_vent_and_command_safe():
     assert s.state is State.VENT
     s.command(5.1, Command.SAFE)
     assert s.state is State.SAFE and s.reason == "COMMAND safe"
+
+
+def test_a_plan_bridges_gaps_and_holds_only_after_it_ran_out():
+    s, seen = running(0.0)
+    # A 10-row chunk at t = 0.1 plans until 0.1 + 9 ticks = 0.28: RUN through 0.28 + 60 ms.
+    for i in range(1, 13):
+        s.supervise(0.1 + 0.02 * i, TickHealth(kpa=OK, input_at=0.1, plan_until=0.28))
+    assert s.state is State.RUN
+    s.supervise(0.1 + 0.02 * 13, TickHealth(kpa=OK, input_at=0.1, plan_until=0.28))
+    assert s.state is State.HOLD
+    assert seen[-1].reason == "targets stale: plan ran out 80 ms ago, none for 260 ms"
+
+
+def test_bridged_gaps_are_counted_with_the_longest():
+    s, _ = running(0.0)
+    arrivals = [0.02, 0.04, 0.16, 0.18, 0.20, 0.30, 0.32]  # gaps of 120 and 100 ms
+    for tick in range(1, 17):
+        t = 0.02 * tick
+        at = max(a for a in arrivals if a <= t + 1e-9)
+        s.supervise(t, TickHealth(kpa=OK, input_at=at, plan_until=at + 0.18))
+    assert s.state is State.RUN
+    assert s.gaps_bridged == 2 and abs(s.longest_gap_s - 0.12) < 1e-9
+    # A gap that ended in HOLD was not bridged.
+    s.supervise(1.0, TickHealth(kpa=OK, input_at=0.32, plan_until=0.5))
+    s.supervise(1.02, TickHealth(kpa=OK, input_at=1.01, plan_until=1.2))
+    assert s.state is State.RUN and s.gaps_bridged == 2

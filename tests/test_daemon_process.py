@@ -163,6 +163,8 @@ def test_run_sim_reaches_setpoints_notifies_systemd_and_stops_on_sigterm(tmp_pat
     assert report["state"] == "RUN", report
     assert _settled(report["kpa"]), report["kpa"]
     assert report["net"]["accepted"]["PRESSURE"] > 100
+    assert report["net"]["restarts"] == 0
+    assert report["gaps"]["bridged"] >= 0 and report["gaps"]["longest_ms"] >= 0.0
     assert "state RUN" in monitor.stdout and "set-point" in monitor.stdout
 
     assert any("READY=1" in m for m in messages), messages

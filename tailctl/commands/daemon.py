@@ -141,6 +141,9 @@ def _status(args: argparse.Namespace) -> int:
     print(f"lateness   p50 {lat.get('p50')} µs  p99 {lat.get('p99')} µs  max {lat.get('max')} µs")
     print(f"accepted   {net.get('accepted')}")
     print(f"dropped    {net.get('dropped_total')} {net.get('dropped')}")
+    print(f"restarts   {net.get('restarts')} senders restarted with a fresh seq")
+    gaps = status.get("gaps", {})
+    print(f"gaps       {gaps.get('bridged')} bridged, longest {gaps.get('longest_ms')} ms")
     print(f"refused    {status.get('refused')}")
     print(f"switches   {status.get('valve_switches')}")
     if "recorder" in status:
