@@ -53,11 +53,10 @@ class ValveResponseCheck:
         ``valves`` are the bits written last tick (bit k inflate k, bit 10 + k deflate k):
         what the chambers saw between the previous reading and this one.
         """
-        open_now = (valves >> _BITS) & 1 == 1
         judged = self._judged
-        judged[:N_CHANNELS] = kpa < self._inflate_below
-        judged[N_CHANNELS:] = kpa > self._deflate_above
-        judged &= open_now
+        np.less(kpa, self._inflate_below, out=judged[:N_CHANNELS])
+        np.greater(kpa, self._deflate_above, out=judged[N_CHANNELS:])
+        judged &= (valves >> _BITS) & 1 == 1
         if (valves & _SIDE).bit_count() > self.max_open:
             judged[:N_CHANNELS] = False
         if (valves >> N_CHANNELS).bit_count() > self.max_open:
