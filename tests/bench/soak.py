@@ -13,6 +13,10 @@ models, and at the same time:
 * a telemetry subscriber keeps its lease and counts frames;
 * the recorder writes every tick to a temporary folder.
 
+The mock chips keep a timestamped history of every transfer for tests to assert on (about
+1 kB a tick, 3.6 MB a minute); the soak empties those histories every few seconds, so the
+RSS it prints is the daemon's and the twin's, not the test rig's tape.
+
 It prints a progress line per minute and then the figures: tick lateness p50/p99/max,
 overruns and the longest overrun streak, RSS at start (after a warm-up) and end, drops by
 reason, HOLD/SAFE transitions with reasons, gaps bridged, telemetry frames and how complete
@@ -38,6 +42,7 @@ import numpy as np
 from tailctl.config import load, with_backend
 from tailctl.control.safety import Command, State, Transition
 from tailctl.daemon import Runtime, TickRecord, recording_header
+from tailctl.hal.rig import MockBuses
 from tailctl.net.client import TailClient
 from tailctl.net.protocol import HEADER, MAGIC, Kind, encode_command, encode_samples
 from tailctl.ppc import trajectories
@@ -60,6 +65,17 @@ def rss_mb() -> float:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
     return math.nan
+
+
+def forget_bus_histories(buses: MockBuses) -> None:
+    """Empty the mock chips' transfer histories (test instrumentation, not the daemon)."""
+    buses.i2c.history.clear()
+    for chip in buses.expanders.values():
+        chip.history.clear()
+    for spi in buses.spi:
+        spi.transfers.clear()
+    for line in buses.lines.values():
+        line.history.clear()
 
 
 def stamp() -> int:
@@ -226,6 +242,7 @@ def soak(minutes: float, seed: int, out: Path) -> dict[str, Any]:
         next_report = wall0 + 60.0
         while (now := time.monotonic()) - wall0 < seconds:
             await asyncio.sleep(0.5)
+            forget_bus_histories(rig.buses)
             if rss_start is None and now - wall0 >= WARMUP_S:
                 rss_start = rss_mb()
             if now >= next_report:
