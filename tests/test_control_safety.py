@@ -140,7 +140,7 @@ def test_a_plan_bridges_gaps_and_holds_only_after_it_ran_out():
     assert s.state is State.RUN
     s.supervise(0.1 + 0.02 * 13, TickHealth(kpa=OK, input_at=0.1, plan_until=0.28))
     assert s.state is State.HOLD
-    assert seen[-1].reason == "targets stale: plan ran out 80 ms ago, none for 260 ms"
+    assert seen[-1].reason == "targets stale: 80 ms past the plan's last row, none for 260 ms"
 
 
 def test_bridged_gaps_are_counted_with_the_longest():

@@ -80,7 +80,8 @@ def test_hold_comes_within_100_ms_after_the_plan_runs_out_and_not_before(kind: s
         hold = next(r for r in after if r.state is State.HOLD)
         assert all(r.state is State.RUN for r in after if r.t < plan_end)
         assert 0.0 < hold.t - plan_end <= 0.100, hold.t - plan_end
-        assert hold.reason.startswith("targets stale: plan ran out")
+        assert hold.reason.startswith("targets stale: ")
+        assert "ms past the plan's last row" in hold.reason
         safe = after[-1]
         assert safe.state is State.SAFE and safe.valves == 0
         assert safe.t - hold.t == pytest.approx(cfg.safety.stale_safe_s, abs=0.021)

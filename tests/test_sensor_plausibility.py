@@ -96,7 +96,7 @@ def test_a_sensor_stuck_while_its_inflate_valve_is_open_goes_safe_naming_both() 
         daemon.inputs.put_command(Command.RESUME, steps.now)
         for _ in range(50):
             daemon.inputs.put_pressure(want, steps.now)
-            steps.tick()
+            before = steps.tick().kpa[3]
         rig.buses.stuck_kpa[3] = float(rig.twin.pressures_kpa[3])  # output stops following
         want[3] = 140.0
         opened = None
@@ -113,6 +113,7 @@ def test_a_sensor_stuck_while_its_inflate_valve_is_open_goes_safe_naming_both() 
     assert record.t - opened <= rig.cfg.safety.verify_ms / 1000 + 0.05
     assert "channel 3 inflate valve open" in record.reason and "sensor 3" in record.reason
     assert chamber > 110.0  # the chamber did fill: it was the sensor that did not follow
+    assert abs(record.kpa[3] - before) < 0.1
 
 
 def test_the_same_step_with_a_healthy_sensor_is_no_fault() -> None:

@@ -175,7 +175,7 @@ class Supervisor:
             self._enter(
                 now,
                 State.HOLD,
-                f"targets stale: plan ran out {starved * 1000:.0f} ms ago, "
+                f"targets stale: {starved * 1000:.0f} ms past the plan's last row, "
                 f"none for {(now - seen) * 1000:.0f} ms",
             )
         elif self.state is State.HOLD and self._stale_hold:

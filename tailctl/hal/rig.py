@@ -41,8 +41,8 @@ class MockBuses:
     """The emulated chips of one rig, for a twin or a test to drive and inspect.
 
     The sensors sit in front of the ADC inputs: ``sensor_offsets_kpa`` is each one's zero
-    error, and a channel in ``stuck_kpa`` outputs that pressure whatever its chamber does
-    (a stuck sensor, or one whose line is blocked).
+    error, and a channel in ``stuck_kpa`` reads as if its chamber stayed at that pressure
+    whatever it does (a stuck sensor, or one whose line is blocked).
     """
 
     i2c: MockI2CBus
@@ -55,9 +55,10 @@ class MockBuses:
 
     def set_sensor_kpa(self, cfg: Config, kpa: np.ndarray) -> None:
         """Drive each channel's ADC input with the SSC output for ``kpa``."""
-        seen = np.asarray(kpa, dtype=float) + self.sensor_offsets_kpa
+        seen = np.array(kpa, dtype=float)
         for k, stuck in self.stuck_kpa.items():
             seen[k] = stuck
+        seen += self.sensor_offsets_kpa
         volts = ssc_volts(seen, cfg.sensors.supply_v, cfg.sensors.full_scale_kpa)
         for k, ch in enumerate(cfg.sensors.map):
             self.adcs[ch.device].inputs[ch.channel] = volts[k]

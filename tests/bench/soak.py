@@ -240,7 +240,7 @@ def soak(minutes: float, seed: int, out: Path) -> dict[str, Any]:
         wall0 = time.monotonic()
         rss_start = None
         next_report = wall0 + 60.0
-        while (now := time.monotonic()) - wall0 < seconds:
+        while (now := time.monotonic()) - wall0 < seconds and not task.done():
             await asyncio.sleep(0.5)
             forget_bus_histories(rig.buses)
             if rss_start is None and now - wall0 >= WARMUP_S:
@@ -316,6 +316,7 @@ def soak(minutes: float, seed: int, out: Path) -> dict[str, Any]:
             telemetry={"frames": sub.frames, "ticks_not_seen": sub.missed},
             publish_errors=daemon.publish_errors,
             twin_late_s=round(runner.late_s, 3),
+            sched=runtime.loop_thread.sched,
         )
         return code
 
