@@ -25,6 +25,8 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 CORE = Path(os.environ.get("TAILCTL_CORE_VENV", ROOT / ".venv-core"))
 HEAVY = ("torch", "mujoco", "numba", "matplotlib")
+#: The core venv's programs see only what is installed in it, never a checkout on PYTHONPATH.
+CORE_ENV = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
 OFFLINE = ("tailctl.sim", "tailctl.learn", "tailctl.evaluation")
 
 
@@ -70,6 +72,7 @@ class RunningDaemon:
             stderr=subprocess.PIPE,
             text=True,
             cwd=tmp,
+            env=CORE_ENV if Path(argv[0]).parent == CORE / "bin" else None,
         )
         self.lines: list[str] = []
         self._reader = threading.Thread(target=self._read, daemon=True)
@@ -114,7 +117,9 @@ class RunningDaemon:
 
 
 def _run(argv: list[str], tmp: Path, timeout: float = 60.0) -> subprocess.CompletedProcess:
-    return subprocess.run(argv, capture_output=True, text=True, cwd=tmp, timeout=timeout)
+    return subprocess.run(
+        argv, capture_output=True, text=True, cwd=tmp, timeout=timeout, env=CORE_ENV
+    )
 
 
 def test_core_daemon_starts_answers_status_and_exits_0_on_sigterm(

@@ -22,7 +22,7 @@ def subnormals_survive() -> bool:
 def test_pipeline_keeps_subnormal_floats() -> None:
     assert subnormals_survive()
     pipeline = pipeline_from_config(load(None))
-    ahead = np.zeros((max(pipeline.lookahead, 1), 2))
+    ahead = np.array([12.0, -4.0])  # the target `lookahead` ticks on
     for tick in range(5):
         pipeline.step(tick, np.array([10.0, -5.0]), ahead)
         pipeline.estimate(np.full(10, 101.325))

@@ -99,6 +99,12 @@ class Inputs:
         self.input_at = now
         return True
 
+    def plan_until(self, period: float) -> float | None:
+        """When the newest chunk's last row is due (arrival + rows − 1 ticks): the plan
+        that bridges lost datagrams until then."""
+        chunk = self.targets if self.mode == "target" else self.pressure
+        return None if chunk is None else chunk.at + (len(chunk.rows) - 1) * period
+
     def put_command(self, command: Command, now: float) -> None:
         if len(self.commands) >= MAX_QUEUED_COMMANDS:  # a flood between two ticks
             self.refused["command_queue_full"] += 1

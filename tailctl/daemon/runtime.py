@@ -161,6 +161,10 @@ class Runtime:
             "ppc": d.inputs.ppc_unavailable or "ready",
             "feedback": self._feedback_status(),
             "trips": d.supervisor.trips,
+            "gaps": {
+                "bridged": d.supervisor.gaps_bridged,
+                "longest_ms": round(d.supervisor.longest_gap_s * 1000, 1),
+            },
             "publish_errors": d.publish_errors,
             "sched": self.loop_thread.sched,
             "transitions": [

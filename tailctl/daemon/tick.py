@@ -116,6 +116,8 @@ class Daemon:
             sensor_faults=() if reading is None else reading.faults,
             read_error=read_error,
             input_at=self.inputs.input_at,
+            plan_until=self.inputs.plan_until(self.period),
+            valves=self.hw.valves.bits,
             overrun_streak=self.loop.streak,
         )
         state = sup.supervise(now, health)
