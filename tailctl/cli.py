@@ -36,6 +36,7 @@ COMMAND_MODULES = (
     "tailctl.commands.ppc",
     "tailctl.commands.sim",
     "tailctl.commands.net",
+    "tailctl.commands.viz",
 )
 
 

@@ -229,6 +229,22 @@ class RecorderConfig:
     enabled: bool = False
     dir: str = "/var/lib/tailctl/recordings"
     chunk_s: float = span(0.05, 60.0, "s", default=1.0)
+    # mcap: one recording.mcap (Foxglove, PlotJuggler, mcap tools); npz: format-1 chunk files.
+    format: str = choice("mcap", "npz", default="mcap")
+
+
+@dataclass(frozen=True)
+class VizConfig:
+    """Live view: a Foxglove WebSocket server (`tailctl.telemetry.foxglove`)."""
+
+    # null = on with `run --sim` and `demo`, off otherwise (the service).
+    enabled: bool | None = None
+    bind: str = "0.0.0.0"
+    # 0 = any free port (tests); the bound port is logged as viz.listening.
+    port: int = span(0, 65_535, "port", default=8765)
+    max_clients: int = span(1, 32, "clients", default=4)
+    # A client whose unsent data exceeds this loses messages (counted) instead of queueing.
+    client_buffer_kb: int = span(16, 65_536, "KiB", default=1024)
 
 
 @dataclass(frozen=True)
@@ -252,6 +268,7 @@ class Config:
     mount: MountConfig = field(default_factory=MountConfig)
     ppc: PPCConfig = field(default_factory=PPCConfig)
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
+    viz: VizConfig = field(default_factory=VizConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
     # Where the file came from, so relative paths in it resolve beside it.
     source: str | None = field(default=None, metadata={"internal": True})

@@ -26,3 +26,20 @@ def test_bench_loop_prints_its_figures(kind: str, capsys: pytest.CaptureFixture[
         assert 0 < figures["udp_to_valve_p50_us"] <= figures["udp_to_valve_p99_us"]
     else:  # TARGET input goes through the PPC, not straight to a set-point
         assert figures["udp_to_valve_p50_us"] is None
+
+
+def test_bench_loop_with_a_foxglove_client_prints_both_windows(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert main(["bench", "loop", "--json", "--seconds", "4", "--viz-client"]) == 0
+    figures = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    viz = figures["viz"]
+    for window in ("without_client", "with_client"):
+        assert viz[window]["seconds"] >= 1.5
+        assert viz[window]["lateness_p99_us"] >= viz[window]["lateness_p50_us"] >= 0
+        assert viz[window]["cpu_pct"] > 0
+    # The client was really there: 8 tick topics (the mock buses have no mocap) in the two
+    # client windows, half the run; half of that is the floor.
+    assert viz["client_messages"] >= 8 * 0.5 * figures["ticks"] * 0.5
+    assert viz["server"]["sent"] >= viz["client_messages"]
+    assert isinstance(viz["p99_change_pct"], float) and isinstance(viz["cpu_change_pct"], float)

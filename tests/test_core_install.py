@@ -22,6 +22,9 @@ from pathlib import Path
 import pytest
 import yaml
 
+from tailctl.bench.foxglove_client import FoxgloveClient
+from tailctl.telemetry.recorder import read_recording
+
 ROOT = Path(__file__).resolve().parents[1]
 CORE = Path(os.environ.get("TAILCTL_CORE_VENV", ROOT / ".venv-core"))
 HEAVY = ("torch", "mujoco", "numba", "matplotlib")
@@ -145,12 +148,38 @@ def test_core_missing_models_are_a_clear_reason_not_a_crash(core: Path, tmp_path
 
 @pytest.mark.parametrize(
     "argv",
-    [["valves", "off", "--mock"], ["config", "show", "--defaults"], ["--version"]],
+    [
+        ["valves", "off", "--mock"],
+        ["config", "show", "--defaults"],
+        ["--version"],
+        ["viz", "layout"],
+    ],
 )
 def test_core_runtime_verbs_work(core: Path, tmp_path: Path, argv: list[str]) -> None:
     done = _run([str(core / "tailctl"), *argv], tmp_path)
     assert done.returncode == 0, done.stderr
     assert "Traceback" not in done.stderr
+
+
+def test_core_daemon_serves_the_live_view_and_records_mcap(core: Path, tmp_path: Path) -> None:
+    """Live view and MCAP recording are runtime features: no extra on the Pi."""
+    cfg = {
+        "viz": {"enabled": True, "bind": "127.0.0.1", "port": 0},
+        "recorder": {"enabled": True, "dir": str(tmp_path / "recordings")},
+    }
+    daemon = RunningDaemon([str(core / "tailctl")], tmp_path, cfg)
+    try:
+        daemon.port()
+        (listening,) = [e for e in daemon.events() if e.get("event") == "viz.listening"]
+        port = int(listening["address"].rsplit(":", 1)[1])
+        with FoxgloveClient("127.0.0.1", port) as client:
+            assert client.recv_json()["op"] == "serverInfo"
+            assert client.recv_json()["op"] == "advertise"
+        assert daemon.status([str(core / "tailctl")])["viz"]["rejected"] == 0
+    finally:
+        assert daemon.stop() == 0
+    (recording,) = (tmp_path / "recordings").iterdir()
+    assert len(read_recording(recording)) > 0 and (recording / "recording.mcap").is_file()
 
 
 def test_core_valves_off_shuts_every_valve(core: Path, tmp_path: Path) -> None:

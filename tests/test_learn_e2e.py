@@ -43,11 +43,11 @@ def test_record_dataset_train_export_on_the_twin(tmp_path, capsys):
 
     # Resuming: a half-written set is redone, finished ones are left alone.
     (rec / "set-01").rename(rec / "set-01.partial")
-    stamp = (rec / "set-00" / "header.json").stat().st_mtime_ns
+    stamp = (rec / "set-00" / "recording.mcap").stat().st_mtime_ns
     assert main(["record", "--sim", "--sets", "4", "--cycles", "4", "--out", str(rec)]) == 0
     assert "resuming" in capsys.readouterr().out
     assert acquire.completed_sets(rec, 4) == [0, 1, 2, 3]
-    assert (rec / "set-00" / "header.json").stat().st_mtime_ns == stamp
+    assert (rec / "set-00" / "recording.mcap").stat().st_mtime_ns == stamp
     assert not (rec / "set-01.partial").exists()
 
     assert main(["dataset", "build", str(rec), "--out", str(data), "--test-sets", "1"]) == 0

@@ -1,4 +1,5 @@
-"""The recorder's chunk files round-trip, seal by time, and survive a partial write."""
+"""The recorder's format-1 chunk files round-trip, seal by time, and survive a partial write
+(format 2, MCAP, is tested in test_recording_mcap.py)."""
 
 from __future__ import annotations
 
@@ -25,7 +26,7 @@ def _row(i: int, t: float) -> dict:
 
 def test_round_trip_and_one_chunk_per_chunk_s(tmp_path):
     rec_dir = tmp_path / "rec"
-    with Recorder(rec_dir, header={"note": "unit"}, chunk_s=0.1, rate_hz=50) as rec:
+    with Recorder(rec_dir, header={"note": "unit"}, chunk_s=0.1, rate_hz=50, format="npz") as rec:
         for i in range(25):  # 0.5 s at 50 Hz
             rec.tick_row(**_row(i, 10.0 + i * 0.02))
             if i % 5 == 0:
@@ -49,7 +50,7 @@ def test_round_trip_and_one_chunk_per_chunk_s(tmp_path):
 
 
 def test_chunk_grows_when_ticks_come_faster_than_rate_hint(tmp_path):
-    with Recorder(tmp_path / "r", chunk_s=1.0, rate_hz=10) as rec:
+    with Recorder(tmp_path / "r", chunk_s=1.0, rate_hz=10, format="npz") as rec:
         for i in range(200):  # 200 rows in 0.2 s: far beyond the 10 Hz capacity
             rec.tick_row(**_row(i, i * 0.001))
     r = read_recording(tmp_path / "r")
@@ -57,7 +58,7 @@ def test_chunk_grows_when_ticks_come_faster_than_rate_hint(tmp_path):
 
 
 def test_reader_ignores_tmp_and_reports_corrupt_chunk(tmp_path):
-    with Recorder(tmp_path / "r", chunk_s=0.05) as rec:
+    with Recorder(tmp_path / "r", chunk_s=0.05, format="npz") as rec:
         for i in range(10):
             rec.tick_row(**_row(i, i * 0.02))
     d = tmp_path / "r"
@@ -70,9 +71,11 @@ def test_reader_ignores_tmp_and_reports_corrupt_chunk(tmp_path):
 
 
 def test_refuses_to_overwrite_and_rejects_foreign_header(tmp_path):
-    Recorder(tmp_path / "r").close()
-    with pytest.raises(FileExistsError):
-        Recorder(tmp_path / "r")
+    for fmt in ("npz", "mcap"):
+        Recorder(tmp_path / fmt, format=fmt).close()
+        for other in ("npz", "mcap"):
+            with pytest.raises(FileExistsError):
+                Recorder(tmp_path / fmt, format=other)
     (tmp_path / "x").mkdir()
     (tmp_path / "x" / "header.json").write_text(json.dumps({"format": "other"}))
     with pytest.raises(RecordingError, match="not a tailctl-recording"):
@@ -80,7 +83,7 @@ def test_refuses_to_overwrite_and_rejects_foreign_header(tmp_path):
 
 
 def test_writer_failure_is_kept_not_raised(tmp_path):
-    rec = Recorder(tmp_path / "r", chunk_s=0.02)
+    rec = Recorder(tmp_path / "r", chunk_s=0.02, format="npz")
     (tmp_path / "r" / "ticks-000001.npz").mkdir()  # the rename onto it fails
     for i in range(5):
         rec.tick_row(**_row(i, i * 0.02))

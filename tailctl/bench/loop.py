@@ -2,14 +2,22 @@
 
 Figures: tick lateness, overruns, CPU, and UDP datagram → valve write latency. The HIL timing
 check (`tailctl.checks.timing`) runs the same bench on the rig's own buses.
+
+With ``viz_client`` the live view is on and the run is four equal windows, A B A B: A with no
+Foxglove client, B with one (`tailctl.bench.foxglove_client` in its own process, as a lab's
+laptop would be) subscribed to every channel. Alternating windows of the same run keep a
+drift in the machine's other load from passing for the client's cost; lateness p99 and CPU
+are printed for each kind of window.
 """
 
 from __future__ import annotations
 
 import asyncio
 import dataclasses
+import json
 import resource
 import socket
+import sys
 import threading
 import time
 from typing import Any
@@ -62,12 +70,58 @@ class _Sender(threading.Thread):
                 seq += 1
                 sock.sendto(self._datagram(rng, seq), self.address)
                 self.sent += 1
+                self.cpu_s = time.thread_time() - cpu0
         self.cpu_s = time.thread_time() - cpu0
 
 
 def _cpu_s() -> float:
     usage = resource.getrusage(resource.RUSAGE_SELF)
     return usage.ru_utime + usage.ru_stime
+
+
+@dataclasses.dataclass
+class _Window:
+    """One measured stretch of the run: wall and CPU seconds, lateness sample range."""
+
+    wall_s: float
+    cpu_s: float
+    first: int
+    last: int
+
+
+def _window_figures(windows: list[_Window], lateness_s: np.ndarray) -> dict[str, Any]:
+    lat = np.concatenate([lateness_s[max(w.first, WARMUP_TICKS) : w.last] for w in windows])
+    lat = lat * 1e6
+    wall = sum(w.wall_s for w in windows)
+    return {
+        "seconds": round(wall, 2),
+        "lateness_p50_us": round(float(np.percentile(lat, 50)), 1),
+        "lateness_p99_us": round(float(np.percentile(lat, 99)), 1),
+        "cpu_pct": round(100.0 * sum(w.cpu_s for w in windows) / wall, 2),
+    }
+
+
+def _change_pct(before: float, after: float) -> float | None:
+    return round(100.0 * (after - before) / before, 1) if before else None
+
+
+async def _start_client(address: tuple[str, int], seconds: float) -> asyncio.subprocess.Process:
+    """The Foxglove client in its own process; returns once it has subscribed."""
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable,
+        "-m",
+        "tailctl.bench.foxglove_client",
+        address[0],
+        str(address[1]),
+        "--seconds",
+        str(seconds),
+        stdout=asyncio.subprocess.PIPE,
+    )
+    assert proc.stdout is not None
+    line = await asyncio.wait_for(proc.stdout.readline(), 30.0)
+    if line.strip() != b"subscribed":
+        raise RuntimeError(f"the Foxglove client did not subscribe: {line!r}")
+    return proc
 
 
 def bench_loop(
@@ -77,11 +131,13 @@ def bench_loop(
     realtime_priority: int | None = None,
     hardware: Hardware | None = None,
     pipeline: SetpointPipeline | None = None,
+    viz_client: bool = False,
 ) -> dict[str, Any]:
     """Run the daemon with a local sender and subscriber; return the figures.
 
     On mock buses unless ``hardware`` is given (the HIL timing check passes the real rig);
-    with a ``pipeline`` the input is TARGET chunks and the PPC runs every tick.
+    with a ``pipeline`` the input is TARGET chunks and the PPC runs every tick; with
+    ``viz_client`` the live view runs and windows with and without a client are compared.
     """
     if hardware is None:
         cfg = with_backend(cfg, "mock")
@@ -97,7 +153,11 @@ def bench_loop(
     subscriber.bind(("127.0.0.1", 0))
     subscriber.setblocking(False)
     listen = f"127.0.0.1:{subscriber.getsockname()[1]}"
-    cfg = dataclasses.replace(cfg, net=dataclasses.replace(cfg.net, telemetry=(listen,)))
+    cfg = dataclasses.replace(
+        cfg,
+        net=dataclasses.replace(cfg.net, telemetry=(listen,)),
+        viz=dataclasses.replace(cfg.viz, enabled=viz_client, bind="127.0.0.1", port=0),
+    )
     if hardware is None:
         hardware = open_hardware(cfg)
     targets = pipeline is not None
@@ -125,20 +185,44 @@ def bench_loop(
             await asyncio.sleep(0.01)
         sender = _Sender(runtime.server.address, rate_hz, stop, targets)
         sender.start()
-        wall0, cpu0 = time.monotonic(), _cpu_s()
         drained = 0
-        while time.monotonic() - wall0 < seconds:
-            await asyncio.sleep(0.1)
-            with_data = True
-            while with_data:
-                try:
-                    subscriber.recv(2048)
-                    drained += 1
-                except BlockingIOError:
-                    with_data = False
+
+        async def measure(span_s: float) -> _Window:
+            nonlocal drained
+            first, wall0 = len(daemon.loop.lateness_s), time.monotonic()
+            cpu0 = _cpu_s() - sender.cpu_s
+            while (left := span_s - (time.monotonic() - wall0)) > 0:
+                await asyncio.sleep(min(0.1, left))
+                with_data = True
+                while with_data:
+                    try:
+                        subscriber.recv(2048)
+                        drained += 1
+                    except BlockingIOError:
+                        with_data = False
+            cpu = _cpu_s() - sender.cpu_s - cpu0
+            return _Window(time.monotonic() - wall0, cpu, first, len(daemon.loop.lateness_s))
+
+        windows: dict[str, list[_Window]] = {"without_client": [], "with_client": []}
+        client_messages = 0
+        if viz_client:
+            assert runtime.viz is not None, runtime.viz_error
+            span = seconds / 4
+            for name in ("without_client", "with_client") * 2:
+                client = None
+                if name == "with_client":
+                    client = await _start_client(runtime.viz.address, span)
+                windows[name].append(await measure(span))
+                if client is not None:
+                    out, _ = await client.communicate()
+                    client_messages += sum(json.loads(out)["messages"].values())
+            all_windows = [w for ws in windows.values() for w in ws]
+        else:
+            all_windows = [await measure(seconds)]
+        wall = sum(w.wall_s for w in all_windows)
+        cpu = sum(w.cpu_s for w in all_windows)
         stop.set()
         sender.join()
-        wall, cpu = time.monotonic() - wall0, _cpu_s() - cpu0 - sender.cpu_s
         daemon.inputs.request_stop("bench done")
         code = await task
         lat = np.fromiter(daemon.loop.lateness_s, float)[WARMUP_TICKS:] * 1e6
@@ -161,6 +245,20 @@ def bench_loop(
             final_state=STATE_NAMES[int(daemon.supervisor.state)],
             sched=runtime.loop_thread.sched,
         )
+        if viz_client:
+            every = np.fromiter(daemon.loop.lateness_s, float)
+            without = _window_figures(windows["without_client"], every)
+            with_client = _window_figures(windows["with_client"], every)
+            figures["viz"] = {
+                "without_client": without,
+                "with_client": with_client,
+                "p99_change_pct": _change_pct(
+                    without["lateness_p99_us"], with_client["lateness_p99_us"]
+                ),
+                "cpu_change_pct": _change_pct(without["cpu_pct"], with_client["cpu_pct"]),
+                "client_messages": client_messages,
+                "server": runtime.viz.status() if runtime.viz else runtime.viz_error,
+            }
         return code
 
     try:

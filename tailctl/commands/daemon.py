@@ -37,7 +37,11 @@ def _recorder(cfg: Config, record: str | None) -> Recorder | None:
     else:
         path = cfg.resolve(cfg.recorder.dir) / time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
     return Recorder(
-        path, recording_header(cfg), chunk_s=cfg.recorder.chunk_s, rate_hz=cfg.control.rate_hz
+        path,
+        recording_header(cfg),
+        chunk_s=cfg.recorder.chunk_s,
+        rate_hz=cfg.control.rate_hz,
+        format=cfg.recorder.format,
     )
 
 
@@ -57,7 +61,12 @@ def _run(args: argparse.Namespace) -> int:
             pipeline, why_not = pipeline_or_reason(cfg)
             recorder = _recorder(cfg, args.record)
             runtime = Runtime(
-                cfg, hardware, pipeline=pipeline, ppc_unavailable=why_not, recorder=recorder
+                cfg,
+                hardware,
+                pipeline=pipeline,
+                ppc_unavailable=why_not,
+                recorder=recorder,
+                viz_default=args.sim,
             )
             if args.sim:
                 inputs = runtime.daemon.inputs
@@ -177,7 +186,9 @@ def _bench_loop(args: argparse.Namespace) -> int:
         if pipeline is None:
             raise UsageError(f"bench loop --input target: {why_not}")
     logs.configure("warning", "json")
-    figures = bench_loop(cfg, args.seconds, args.rate, args.realtime, pipeline=pipeline)
+    figures = bench_loop(
+        cfg, args.seconds, args.rate, args.realtime, pipeline=pipeline, viz_client=args.viz_client
+    )
     logs.flush()
     if args.json:
         print(json.dumps(figures))
@@ -229,5 +240,10 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         choices=("pressure", "target"),
         default="pressure",
         help="PRESSURE set-points (UDP → valve latency), or TARGET chunks with the PPC on",
+    )
+    p.add_argument(
+        "--viz-client",
+        action="store_true",
+        help="live view on; windows A B A B without / with a subscribed Foxglove client",
     )
     p.set_defaults(func=_bench_loop)

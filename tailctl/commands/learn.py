@@ -105,15 +105,15 @@ def _dataset_build(args: argparse.Namespace) -> int:
             args.time_scale,
         )
     else:
+        from tailctl.telemetry.recorder import is_recording
+
         dirs: list[Path] = []
         for p in sources:
-            if (p / "header.json").is_file():
+            if is_recording(p):
                 dirs.append(p)
             else:
                 dirs += sorted(
-                    d
-                    for d in p.glob("set-*")
-                    if (d / "header.json").is_file() and not d.name.endswith(".partial")
+                    d for d in p.glob("set-*") if is_recording(d) and ".partial" not in d.name
                 )
         if not dirs:
             raise UsageError(f"dataset build: no recordings in {[str(s) for s in sources]}")
@@ -279,7 +279,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         "build", parents=[common], help="recordings (or CSV files) -> synchronised 50 Hz data set"
     )
     build.add_argument(
-        "sources", nargs="+", help="recording folders, folders of set-NN recordings, or CSV files"
+        "sources",
+        nargs="+",
+        help="recordings (folders or .mcap files), folders of set-NN recordings, or CSV files",
     )
     build.add_argument("--out", required=True, help="data set file (.npz)")
     build.add_argument("--test-sets", type=int, default=3, help="last N sets are test sets")

@@ -8,6 +8,7 @@ import asyncio
 import gc
 import signal
 import sys
+import time
 from typing import Any
 
 import structlog
@@ -20,6 +21,8 @@ from tailctl.daemon.loop import SWITCH_INTERVAL_S, DeadlineLoop
 from tailctl.daemon.tick import Daemon, TickRecord
 from tailctl.hal.rig import Hardware
 from tailctl.net.protocol import Message, Telemetry
+from tailctl.telemetry.channels import Clock
+from tailctl.telemetry.foxglove import FoxgloveServer
 from tailctl.telemetry.publisher import TelemetryPublisher, age_ms, telemetry_flags
 from tailctl.telemetry.recorder import Recorder
 from tailctl.telemetry.sdnotify import Notifier
@@ -39,7 +42,9 @@ class Runtime:
         ppc_unavailable: str | None = None,
         recorder: Recorder | None = None,
         notifier: Notifier | None = None,
+        viz_default: bool = False,
     ) -> None:
+        """``viz_default``: whether the live view runs when ``viz.enabled`` is null."""
         from tailctl.net.server import NetServer
 
         self.cfg = cfg
@@ -57,6 +62,9 @@ class Runtime:
         self.torso = TorsoCompensation(cfg.mount, cfg.net.workspace_radius_mm)
         self.server = NetServer(cfg, on_message=self._on_message, status=self.status)
         self.publisher: TelemetryPublisher | None = None
+        self.viz_wanted = viz_default if cfg.viz.enabled is None else cfg.viz.enabled
+        self.viz: FoxgloveServer | None = None
+        self.viz_error = ""
         self.loop_thread = DeadlineLoop(
             self.daemon, on_overrun=self._on_overrun, on_exit=self._on_loop_exit
         )
@@ -67,26 +75,44 @@ class Runtime:
     # ---- tick thread callbacks (cheap, non-blocking)
 
     def _on_tick(self, record: TickRecord) -> None:
-        daemon = self.daemon
-        if self.recorder is not None:
-            queue = daemon.inputs.mocap_queue
+        recorder, viz = self.recorder, self.viz
+        if recorder is not None or viz is not None:
+            queue = self.daemon.inputs.mocap_queue
             while queue:
                 at, yz = queue.popleft()
-                self.recorder.mocap_row(at, yz)
-            self.recorder.tick_row(
-                record.t,
-                record.tick,
-                record.kpa,
-                record.setpoints,
-                record.valves,
-                record.target,
-                int(record.state),
-                record.mocap,
-            )
+                if recorder is not None:
+                    recorder.mocap_row(at, yz)
+                if viz is not None:
+                    viz.offer_mocap(at, yz)
+            row = self.row(record)
+            if recorder is not None:
+                recorder.tick_row(**row)
+            if viz is not None:
+                viz.offer(row)
         if self.publisher is not None:
             self.publisher.publish(self.telemetry(record))
         if record.healthy:
             self.notifier.healthy_tick(record.t)
+
+    def row(self, record: TickRecord) -> dict[str, Any]:
+        """The tick's row for the recorder and the live view (`tailctl.telemetry.channels`)."""
+        publisher = self.publisher
+        return {
+            "t": record.t,
+            "tick": record.tick,
+            "kpa": record.kpa,
+            "setpoint": record.setpoints,
+            "valves": record.valves,
+            "target": record.target,
+            "state": int(record.state),
+            "mocap": record.mocap,
+            "estimate": record.estimate,
+            "reason": record.reason,
+            "lateness_us": self.daemon.loop.last_lateness_s * 1e6,
+            "skipped": self.daemon.loop.skipped,
+            "net_drops": self.server.gate.total_dropped,
+            "telemetry_drops": 0 if publisher is None else publisher.dropped,
+        }
 
     def telemetry(self, record: TickRecord) -> Telemetry:
         loop = self.daemon.loop
@@ -168,6 +194,10 @@ class Runtime:
             out["valves"] = latest.valves
         if self.publisher is not None:
             out["telemetry"] = {"sent": self.publisher.sent, "dropped": self.publisher.dropped}
+        if self.viz is not None:
+            out["viz"] = self.viz.status()
+        elif self.viz_error:
+            out["viz"] = {"error": self.viz_error}
         if self.recorder is not None:
             out["recorder"] = {
                 "path": str(self.recorder.path),
@@ -192,6 +222,8 @@ class Runtime:
         self.publisher = TelemetryPublisher(
             self.cfg.net.telemetry, self.server.key, extra=self.server.subscribers
         )
+        if self.viz_wanted:
+            await self._start_viz()
         log.info(
             "daemon.start",
             rate_hz=self.cfg.control.rate_hz,
@@ -211,6 +243,8 @@ class Runtime:
             self.loop_thread.join()
             self.server.close()
             self.publisher.close()
+            if self.viz is not None:
+                await self.viz.close()
             gc.unfreeze()
         error = self.loop_thread.error
         if error is not None:
@@ -226,6 +260,25 @@ class Runtime:
             valves=self.daemon.hw.valves.bits,
         )
         return 0
+
+    async def _start_viz(self) -> None:
+        """The live view is a convenience: if it cannot listen, the daemon runs without it."""
+        viz = self.cfg.viz
+        server = FoxgloveServer(
+            viz.bind,
+            viz.port,
+            Clock(time.time(), time.monotonic()),
+            max_clients=viz.max_clients,
+            client_buffer_kb=viz.client_buffer_kb,
+            metadata={"rate_hz": f"{self.cfg.control.rate_hz:g}"},
+        )
+        try:
+            await server.start()
+        except OSError as exc:
+            self.viz_error = f"cannot listen on {viz.bind}:{viz.port}: {exc.strerror or exc}"
+            log.warning("viz.unavailable", reason=self.viz_error)
+            return
+        self.viz = server
 
 
 def recording_header(cfg: Config) -> dict[str, Any]:

@@ -127,7 +127,7 @@ def run(
     errors: list[BaseException] = []
     with SimRig(cfg) as rig:
         runner = WallClockRunner(rig.twin)
-        runtime = Runtime(rig.cfg, rig.hardware, pipeline=pipeline)
+        runtime = Runtime(rig.cfg, rig.hardware, pipeline=pipeline, viz_default=True)
         publish = runtime.daemon.on_tick
         assert publish is not None
 

@@ -32,7 +32,7 @@ from tailctl.daemon import Daemon, LockStep, Runtime, TickRecord, recording_head
 from tailctl.hal.rig import open_hardware
 from tailctl.learn.protocol import Schedule
 from tailctl.sim.params import Randomisation, TwinParams, randomised
-from tailctl.telemetry.recorder import Recorder
+from tailctl.telemetry.recorder import Recorder, is_recording
 
 Progress = Callable[[int, int], None]
 
@@ -42,7 +42,7 @@ def set_dir(out: Path, index: int) -> Path:
 
 
 def completed_sets(out: Path, n_sets: int) -> list[int]:
-    return [i for i in range(n_sets) if (set_dir(out, i) / "header.json").is_file()]
+    return [i for i in range(n_sets) if is_recording(set_dir(out, i))]
 
 
 def twin_params(randomise: bool, seed: int, index: int) -> TwinParams:
@@ -76,7 +76,11 @@ def record_set_sim(
 
     with SimRig(cfg, params=params, seed=seed) as rig:
         recorder = Recorder(
-            partial, header=header, chunk_s=cfg.recorder.chunk_s, rate_hz=cfg.control.rate_hz
+            partial,
+            header=header,
+            chunk_s=cfg.recorder.chunk_s,
+            rate_hz=cfg.control.rate_hz,
+            format=cfg.recorder.format,
         )
 
         def on_tick(r: TickRecord) -> None:
@@ -136,7 +140,11 @@ def record_set_live(
     if mocap_latency_s is not None:
         header["mocap_latency_s"] = mocap_latency_s
     recorder = Recorder(
-        partial, header=header, chunk_s=cfg.recorder.chunk_s, rate_hz=cfg.control.rate_hz
+        partial,
+        header=header,
+        chunk_s=cfg.recorder.chunk_s,
+        rate_hz=cfg.control.rate_hz,
+        format=cfg.recorder.format,
     )
     hardware = open_hardware(cfg)
     try:

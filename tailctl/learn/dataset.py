@@ -176,7 +176,9 @@ def set_from_recording(
         )
     except ValueError as exc:
         raise DatasetError(f"{path}: {exc}") from exc
-    return SetData(Path(path).name, grid["kpa"], grid["tip"], grid["setpoint"], latency_s, xcorr)
+    p = Path(path)
+    name = p.stem if p.is_file() else p.name  # set-03.mcap and set-03/ are the same set
+    return SetData(name, grid["kpa"], grid["tip"], grid["setpoint"], latency_s, xcorr)
 
 
 def from_recordings(

@@ -1,2 +1,3 @@
-"""Telemetry: structured logs through a background writer, the UDP telemetry stream, and the
-crash-safe recorder."""
+"""Telemetry: structured logs through a background writer, the UDP telemetry stream, the
+crash-safe recorder (MCAP or format-1 NPZ), and the Foxglove live view; `channels` is the
+one table of topics the live view and MCAP recordings share."""

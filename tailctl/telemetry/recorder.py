@@ -1,6 +1,8 @@
-"""Crash-safe recording of every tick (and every mocap sample) into ~1 s NPZ chunks.
+"""Crash-safe recording of every tick (and every mocap sample) in ~1 s chunks.
 
-A recording is a directory::
+A recording is a directory. Format 2 (the default, ``recorder.format: mcap``) holds one
+``recording.mcap`` (`tailctl.telemetry.recording_mcap`: Foxglove and the ``mcap`` tools open
+it). Format 1 (``npz``, what older recordings are, still written on request)::
 
     header.json          what was recorded: format version, columns, rate, state names,
                          wall-clock ↔ monotonic anchor, anything the caller adds (config…)
@@ -11,12 +13,13 @@ A recording is a directory::
     mocap-000000.npz     t float64 [m] (monotonic s at arrival), yz float64 [m,2] mm
 
 Why chunks: a daemon killed with SIGKILL (or a power cut) loses only the rows not yet sealed,
-at most one chunk (``chunk_s``, default 1 s). A chunk is written to ``*.tmp``, flushed,
-fsynced and atomically renamed, so a file with the final name is always complete; readers
-ignore ``*.tmp``. The tick only copies a row into a preallocated buffer; a background thread
-does the file I/O, so recording never delays a valve write.
+at most one chunk (``chunk_s``, default 1 s). Format 1 writes a chunk to ``*.tmp``, flushes,
+fsyncs and renames it, so a file with the final name is always complete (readers ignore
+``*.tmp``); format 2 appends the chunk to the MCAP file and fsyncs it before the next. The
+tick only copies a row into a preallocated buffer; a background thread encodes and writes,
+so recording never delays a valve write.
 
-`read_recording(path)` concatenates the chunks back into one `Recording`.
+`read_recording(path)` reads either format back into one `Recording`.
 """
 
 from __future__ import annotations
@@ -28,34 +31,29 @@ import threading
 import time
 import zipfile
 from collections.abc import Mapping
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-FORMAT = "tailctl-recording"
+from tailctl.telemetry.recording import (
+    FORMAT,
+    MCAP_TICK_COLUMNS,
+    MOCAP_COLUMNS,
+    TICK_COLUMNS,
+    Recording,
+    RecordingError,
+    Spec,
+    as_arrays,
+)
+from tailctl.telemetry.recording_mcap import FORMAT_VERSION as MCAP_VERSION
+from tailctl.telemetry.recording_mcap import McapSink, mcap_file, read_mcap_recording
+
+__all__ = ["FORMATS", "Recorder", "Recording", "RecordingError", "is_recording", "read_recording"]
+
 FORMAT_VERSION = 1
-N_CHANNELS = 10
-
-TICK_COLUMNS: dict[str, tuple[str, tuple[int, ...]]] = {
-    "t": ("float64", ()),
-    "tick": ("int64", ()),
-    "kpa": ("float64", (N_CHANNELS,)),
-    "setpoint": ("float64", (N_CHANNELS,)),
-    "valves": ("uint32", ()),
-    "target": ("float64", (2,)),
-    "state": ("uint8", ()),
-    "mocap": ("float64", (2,)),
-}
-MOCAP_COLUMNS: dict[str, tuple[str, tuple[int, ...]]] = {
-    "t": ("float64", ()),
-    "yz": ("float64", (2,)),
-}
-
-
-class RecordingError(ValueError):
-    """A recording directory that cannot be read back; the message names the file."""
+FORMATS = ("mcap", "npz")
+NO_POINT = (np.nan, np.nan)
 
 
 def _fsync_dir(path: Path) -> None:
@@ -80,7 +78,7 @@ def write_atomic(path: Path, write: Any) -> None:
 class _Columns:
     """Preallocated column buffers for one chunk; grows by doubling if a chunk runs long."""
 
-    def __init__(self, spec: Mapping[str, tuple[str, tuple[int, ...]]], capacity: int) -> None:
+    def __init__(self, spec: Spec, capacity: int) -> None:
         self.spec = spec
         self.n = 0
         self.arrays = {
@@ -108,13 +106,36 @@ class _Columns:
         return out
 
 
+class _NpzSink:
+    """Format 1: each chunk as ``ticks-NNNNNN.npz`` / ``mocap-NNNNNN.npz``, written atomically."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.index = {"ticks": 0, "mocap": 0}
+
+    def write(self, ticks: Mapping[str, np.ndarray], mocap: Mapping[str, np.ndarray]) -> int:
+        written = 0
+        for kind, arrays, spec in (("ticks", ticks, TICK_COLUMNS), ("mocap", mocap, MOCAP_COLUMNS)):
+            if not arrays:
+                continue
+            name = f"{kind}-{self.index[kind]:06d}.npz"
+            self.index[kind] += 1
+            chosen = {k: arrays[k] for k in spec}
+            write_atomic(self.path / name, lambda f, a=chosen: np.savez(f, **a))
+            written += 1
+        return written
+
+    def close(self) -> None:
+        """Every chunk is its own finished file: nothing to close."""
+
+
 class Recorder:
     """Appends tick and mocap rows; seals a chunk every ``chunk_s`` of recorded time.
 
     ``tick_row`` and ``mocap_row`` are cheap (a copy into a buffer); sealing hands the arrays
     to a writer thread. ``close()`` seals what is left and waits for the writer. Errors in the
     writer (disk full…) stop recording, are kept in ``error`` and do not reach the caller's
-    control loop.
+    control loop. ``format`` is ``"mcap"`` (format 2) or ``"npz"`` (format 1).
     """
 
     def __init__(
@@ -123,35 +144,43 @@ class Recorder:
         header: Mapping[str, Any] | None = None,
         chunk_s: float = 1.0,
         rate_hz: float = 50.0,
+        format: str = "mcap",
     ) -> None:
+        if format not in FORMATS:
+            raise ValueError(f"recording format {format!r} is not one of {FORMATS}")
         self.path = Path(path)
         self.chunk_s = chunk_s
+        self.format = format
         self.path.mkdir(parents=True, exist_ok=True)
-        if (self.path / "header.json").exists():
+        if is_recording(self.path):
             raise FileExistsError(f"{self.path} already holds a recording")
         capacity = max(8, int(chunk_s * rate_hz * 1.25) + 1)
-        self._ticks = _Columns(TICK_COLUMNS, capacity)
+        tick_spec = MCAP_TICK_COLUMNS if format == "mcap" else TICK_COLUMNS
+        self._ticks = _Columns(tick_spec, capacity)
         self._mocap = _Columns(MOCAP_COLUMNS, capacity)
-        self._tick_chunk = 0
-        self._mocap_chunk = 0
         self._chunk_start: float | None = None
-        self._queue: queue.Queue[tuple[Path, dict[str, np.ndarray]] | None] = queue.Queue()
+        self._queue: queue.Queue[tuple[dict, dict] | None] = queue.Queue()
         self.error: BaseException | None = None
         self.chunks_written = 0
         self.closed = False
         full_header = {
             "format": FORMAT,
-            "version": FORMAT_VERSION,
+            "version": MCAP_VERSION if format == "mcap" else FORMAT_VERSION,
             "chunk_s": chunk_s,
             "rate_hz": rate_hz,
-            "columns": {k: [d, list(s)] for k, (d, s) in TICK_COLUMNS.items()},
+            "columns": {k: [d, list(s)] for k, (d, s) in tick_spec.items()},
             "mocap_columns": {k: [d, list(s)] for k, (d, s) in MOCAP_COLUMNS.items()},
             "started_wall": time.time(),
             "started_monotonic": time.monotonic(),
             **(header or {}),
         }
-        text = json.dumps(full_header, indent=2, sort_keys=True, default=str).encode()
-        write_atomic(self.path / "header.json", lambda f: f.write(text))
+        self._sink: McapSink | _NpzSink
+        if format == "mcap":
+            self._sink = McapSink(self.path / "recording.mcap", full_header)
+        else:
+            text = json.dumps(full_header, indent=2, sort_keys=True, default=str).encode()
+            write_atomic(self.path / "header.json", lambda f: f.write(text))
+            self._sink = _NpzSink(self.path)
         self._writer = threading.Thread(target=self._write_loop, name="recorder", daemon=True)
         self._writer.start()
 
@@ -165,7 +194,15 @@ class Recorder:
         target: tuple[float, float] | np.ndarray,
         state: int,
         mocap: tuple[float, float] | np.ndarray,
+        *,
+        estimate: tuple[float, float] = NO_POINT,
+        reason: str = "",
+        lateness_us: float = np.nan,
+        skipped: float = np.nan,
+        net_drops: float = np.nan,
+        telemetry_drops: float = np.nan,
     ) -> None:
+        """One tick's row; the keyword columns are recorded by format 2 only."""
         if self.closed:
             return
         if self._chunk_start is None:
@@ -183,6 +220,12 @@ class Recorder:
                 "target": target,
                 "state": state,
                 "mocap": mocap,
+                "estimate": estimate,
+                "reason": reason,
+                "lateness_us": lateness_us,
+                "skipped": skipped,
+                "net_drops": net_drops,
+                "telemetry_drops": telemetry_drops,
             }
         )
 
@@ -192,29 +235,27 @@ class Recorder:
             self._mocap.append({"t": t, "yz": yz})
 
     def seal(self) -> None:
-        """Hand the buffered rows to the writer as the next chunk files."""
-        if self._ticks.n:
-            name = f"ticks-{self._tick_chunk:06d}.npz"
-            self._tick_chunk += 1
-            self._queue.put((self.path / name, self._ticks.take()))
-        if self._mocap.n:
-            name = f"mocap-{self._mocap_chunk:06d}.npz"
-            self._mocap_chunk += 1
-            self._queue.put((self.path / name, self._mocap.take()))
+        """Hand the buffered rows to the writer as the next chunk."""
+        if self._ticks.n or self._mocap.n:
+            ticks = self._ticks.take() if self._ticks.n else {}
+            mocap = self._mocap.take() if self._mocap.n else {}
+            self._queue.put((ticks, mocap))
 
     def _write_loop(self) -> None:
         while True:
             item = self._queue.get()
             if item is None:
-                return
+                break
             if self.error is not None:
                 continue
-            path, arrays = item
             try:
-                write_atomic(path, lambda f, a=arrays: np.savez(f, **a))
-                self.chunks_written += 1
+                self.chunks_written += self._sink.write(*item)
             except OSError as exc:
                 self.error = exc
+        try:
+            self._sink.close()
+        except OSError as exc:
+            self.error = self.error or exc
 
     def close(self) -> None:
         if self.closed:
@@ -231,21 +272,7 @@ class Recorder:
         self.close()
 
 
-@dataclass(frozen=True)
-class Recording:
-    """A recording read back: header plus the concatenated tick and mocap columns."""
-
-    header: dict[str, Any]
-    ticks: dict[str, np.ndarray]
-    mocap: dict[str, np.ndarray]
-
-    def __len__(self) -> int:
-        return len(self.ticks["t"])
-
-
-def _read_chunks(
-    path: Path, prefix: str, spec: Mapping[str, tuple[str, tuple[int, ...]]]
-) -> dict[str, np.ndarray]:
+def _read_chunks(path: Path, prefix: str, spec: Spec) -> dict[str, np.ndarray]:
     parts: dict[str, list[np.ndarray]] = {name: [] for name in spec}
     chunks = sorted(path.glob(f"{prefix}-*.npz"), key=lambda c: int(c.stem.split("-")[1]))
     for chunk in chunks:
@@ -255,18 +282,19 @@ def _read_chunks(
                     parts[name].append(data[name])
         except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
             raise RecordingError(f"{chunk}: unreadable chunk ({exc})") from exc
-    out = {}
-    for name, (dtype, shape) in spec.items():
-        if parts[name]:
-            out[name] = np.concatenate(parts[name])
-        else:
-            out[name] = np.empty((0, *shape), dtype=dtype)
-    return out
+    return as_arrays(parts, spec)
+
+
+def is_recording(path: str | Path) -> bool:
+    """A folder holding a recording of either format (or a format-2 ``.mcap`` file)."""
+    return (Path(path) / "header.json").is_file() or mcap_file(path) is not None
 
 
 def read_recording(path: str | Path) -> Recording:
-    """Read a recording directory; chunks still named ``*.tmp`` (cut off by a crash) are
-    not part of it."""
+    """Read a recording of either format. Format 1: chunks still named ``*.tmp`` (cut off by
+    a crash) are not part of it; format 2: a file cut short reads to its last whole chunk."""
+    if mcap_file(path) is not None:
+        return read_mcap_recording(path)
     p = Path(path)
     try:
         header = json.loads((p / "header.json").read_text())

@@ -1,0 +1,349 @@
+"""Live view: a Foxglove WebSocket server (subprotocol ``foxglove.websocket.v1``) on asyncio.
+
+Why our own (RFC 6455 framing and the Foxglove spec are small): it needs no package on the
+Pi's core install, runs on the daemon's own event loop, and its back-pressure is ours. The
+tick thread only appends its row to a deque (`offer`); a task on the event loop drains it
+every `PUMP_S`, JSON-encodes each subscribed topic once and queues one binary Message Data
+frame per subscriber without waiting. A client whose send buffer is over
+``viz.client_buffer_kb`` loses messages (counted in ``dropped``), never the tick.
+
+What is spoken: the HTTP upgrade (``Sec-WebSocket-Protocol: foxglove.websocket.v1``),
+``serverInfo`` and ``advertise`` (the channels of `tailctl.telemetry.channels`, JSON
+encoding, JSON Schema), client ``subscribe`` / ``unsubscribe``, Message Data (opcode 1,
+``u32`` subscription id, ``u64`` ns timestamp, JSON payload), ping/pong and close. Anything
+else a client sends gets a ``status`` message and is counted in ``rejected``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import contextlib
+import hashlib
+import json
+import struct
+import time
+from collections import deque
+from collections.abc import Mapping
+from typing import Any
+
+import structlog
+
+from tailctl.telemetry import channels
+
+log = structlog.get_logger("tailctl.viz")
+
+SUBPROTOCOL = "foxglove.websocket.v1"
+WS_GUID = b"258EAFA5-E914-47DA-95CA-C5AB0DC85B11"
+PUMP_S = 0.02
+MAX_CLIENT_FRAME = 64 * 1024
+HANDSHAKE_TIMEOUT_S = 5.0
+OP_TEXT, OP_BINARY, OP_CLOSE, OP_PING, OP_PONG = 0x1, 0x2, 0x8, 0x9, 0xA
+MESSAGE_DATA = 0x01
+STATUS_INFO, STATUS_WARNING, STATUS_ERROR = 0, 1, 2
+
+
+class ProtocolError(Exception):
+    """A client broke the WebSocket framing: the connection is closed."""
+
+
+def accept_key(key: str) -> str:
+    """RFC 6455 §4.2.2: base64(SHA-1(key ‖ GUID))."""
+    return base64.b64encode(hashlib.sha1(key.encode() + WS_GUID).digest()).decode()
+
+
+def frame(opcode: int, payload: bytes) -> bytes:
+    """One unmasked, final server frame."""
+    n = len(payload)
+    if n < 126:
+        head = struct.pack("!BB", 0x80 | opcode, n)
+    elif n < 1 << 16:
+        head = struct.pack("!BBH", 0x80 | opcode, 126, n)
+    else:
+        head = struct.pack("!BBQ", 0x80 | opcode, 127, n)
+    return head + payload
+
+
+async def read_frame(reader: asyncio.StreamReader, masked: bool = True) -> tuple[bool, int, bytes]:
+    """(fin, opcode, payload) of the next frame; client frames must be masked (§5.1)."""
+    b0, b1 = await reader.readexactly(2)
+    n = b1 & 0x7F
+    if n == 126:
+        (n,) = struct.unpack("!H", await reader.readexactly(2))
+    elif n == 127:
+        (n,) = struct.unpack("!Q", await reader.readexactly(8))
+    if bool(b1 & 0x80) != masked:
+        raise ProtocolError("client frames must be masked" if masked else "masked server frame")
+    if n > MAX_CLIENT_FRAME and masked:
+        raise ProtocolError(f"frame of {n} bytes is over {MAX_CLIENT_FRAME}")
+    mask = await reader.readexactly(4) if masked else b""
+    payload = await reader.readexactly(n)
+    if masked:
+        payload = bytes(b ^ mask[i % 4] for i, b in enumerate(payload))
+    return bool(b0 & 0x80), b0 & 0x0F, payload
+
+
+class _Client:
+    def __init__(self, writer: asyncio.StreamWriter, peer: str, buffer_bytes: int) -> None:
+        self.writer, self.peer, self.buffer_bytes = writer, peer, buffer_bytes
+        self.subscriptions: dict[int, int] = {}  # subscription id → channel id
+        self.sent = 0
+        self.dropped = 0
+
+    def send(self, opcode: int, payload: bytes) -> bool:
+        if self.writer.is_closing():
+            return False
+        if self.writer.transport.get_write_buffer_size() > self.buffer_bytes:
+            self.dropped += 1
+            return False
+        self.writer.write(frame(opcode, payload))
+        self.sent += 1
+        return True
+
+    def send_json(self, message: Mapping[str, Any]) -> None:
+        self.send(OP_TEXT, json.dumps(message).encode())
+
+    def status(self, level: int, message: str) -> None:
+        self.send_json({"op": "status", "level": level, "message": message})
+
+
+class FoxgloveServer:
+    """Serves the daemon's channels to Foxglove clients; fed by `offer` from the tick."""
+
+    def __init__(
+        self,
+        bind: str,
+        port: int,
+        clock: channels.Clock,
+        *,
+        max_clients: int = 4,
+        client_buffer_kb: int = 1024,
+        metadata: Mapping[str, str] | None = None,
+    ) -> None:
+        self.bind, self.port, self.clock = bind, port, clock
+        self.max_clients = max_clients
+        self.buffer_bytes = client_buffer_kb * 1024
+        self.metadata = dict(metadata or {})
+        self.specs = channels.channel_specs()
+        self.topics = dict(zip((s.id for s in self.specs), channels.TOPICS, strict=True))
+        self.clients: set[_Client] = set()
+        self._rows: deque[Mapping[str, Any]] = deque(maxlen=256)
+        self._mocap: deque[Mapping[str, Any]] = deque(maxlen=256)
+        self._server: asyncio.Server | None = None
+        self._pump: asyncio.Task[None] | None = None
+        self.address: tuple[str, int] | None = None
+        self.sent = 0
+        self.rejected = 0
+        self._gone_dropped = 0
+        self.session = str(time.time_ns())
+
+    # ---- tick thread: one append each, nothing else
+
+    def offer(self, row: Mapping[str, Any]) -> None:
+        self._rows.append(row)
+
+    def offer_mocap(self, t: float, yz: tuple[float, float]) -> None:
+        self._mocap.append({"t": t, "yz": yz})
+
+    # ---- event loop
+
+    @property
+    def dropped(self) -> int:
+        return self._gone_dropped + sum(c.dropped for c in self.clients)
+
+    async def start(self) -> None:
+        self._server = await asyncio.start_server(self._handle, self.bind, self.port)
+        self.address = self._server.sockets[0].getsockname()[:2]
+        self._pump = asyncio.get_running_loop().create_task(self._pump_loop())
+        log.info("viz.listening", address=f"{self.address[0]}:{self.address[1]}")
+
+    async def close(self) -> None:
+        if self._pump is not None:
+            self._pump.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._pump
+        for client in list(self.clients):
+            client.send(OP_CLOSE, struct.pack("!H", 1001))
+            client.writer.close()
+        if self._server is not None:
+            self._server.close()
+            await self._server.wait_closed()
+
+    def status(self) -> dict[str, Any]:
+        return {
+            "clients": len(self.clients),
+            "sent": self.sent,
+            "dropped": self.dropped,
+            "rejected": self.rejected,
+        }
+
+    async def _pump_loop(self) -> None:
+        while True:
+            await asyncio.sleep(PUMP_S)
+            self.flush()
+
+    def flush(self) -> None:
+        """Encode and queue every row offered since the last flush (subscribed topics only)."""
+        rows, mocap = self._rows, self._mocap
+        wanted: dict[int, list[tuple[_Client, int]]] = {}
+        for client in self.clients:
+            for sub_id, channel_id in client.subscriptions.items():
+                wanted.setdefault(channel_id, []).append((client, sub_id))
+        while rows or mocap:
+            source = rows if rows else mocap
+            row = source.popleft()
+            for channel_id, topic in self.topics.items():
+                if (topic is channels.MOCAP_TOPIC) != (source is mocap):
+                    continue
+                targets = wanted.get(channel_id)
+                if not targets:
+                    continue
+                head = struct.pack("<Q", self.clock.ns(float(row["t"])))
+                payload = channels.encode(topic, row)
+                for client, sub_id in targets:
+                    data = struct.pack("<BI", MESSAGE_DATA, sub_id) + head + payload
+                    if client.send(OP_BINARY, data):
+                        self.sent += 1
+
+    # ---- one connection
+
+    async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        host, port = writer.get_extra_info("peername")[:2]
+        peer = f"{host}:{port}"
+        client: _Client | None = None
+        try:
+            if not await self._upgrade(reader, writer):
+                return
+            client = _Client(writer, peer, self.buffer_bytes)
+            self.clients.add(client)
+            log.info("viz.client", peer=peer, clients=len(self.clients))
+            client.send_json(
+                {
+                    "op": "serverInfo",
+                    "name": "tailctl",
+                    "capabilities": [],
+                    "supportedEncodings": [],
+                    "metadata": self.metadata,
+                    "sessionId": self.session,
+                }
+            )
+            client.send_json({"op": "advertise", "channels": [self._advert(s) for s in self.specs]})
+            await self._serve(reader, client)
+        except (asyncio.IncompleteReadError, asyncio.LimitOverrunError, OSError, TimeoutError):
+            pass  # the client went away or never finished its request
+        except ProtocolError as exc:
+            self.rejected += 1
+            log.warning("viz.protocol_error", peer=peer, error=str(exc))
+            with contextlib.suppress(ConnectionError):
+                writer.write(frame(OP_CLOSE, struct.pack("!H", 1002)))
+        finally:
+            if client is not None:
+                self.clients.discard(client)
+                self._gone_dropped += client.dropped
+                log.info("viz.client_gone", peer=peer, sent=client.sent, dropped=client.dropped)
+            writer.close()
+
+    @staticmethod
+    def _advert(spec: Any) -> dict[str, Any]:
+        return {
+            "id": spec.id,
+            "topic": spec.topic,
+            "encoding": spec.encoding,
+            "schemaName": spec.schema_name,
+            "schema": spec.schema,
+            "schemaEncoding": spec.schema_encoding,
+        }
+
+    async def _upgrade(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> bool:
+        """The HTTP/1.1 upgrade; False (after an HTTP error reply) if it is not one for us."""
+        request = await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), HANDSHAKE_TIMEOUT_S)
+        lines = request.decode("latin-1").split("\r\n")
+        headers = {}
+        for line in lines[1:]:
+            name, sep, value = line.partition(":")
+            if sep:
+                headers[name.strip().lower()] = value.strip()
+        offered = [p.strip() for p in headers.get("sec-websocket-protocol", "").split(",")]
+        problem: tuple[str, str] | None = None
+        if not lines[0].startswith("GET ") or "websocket" not in headers.get("upgrade", "").lower():
+            problem = "400 Bad Request", "a WebSocket upgrade is expected"
+        elif "sec-websocket-key" not in headers:
+            problem = "400 Bad Request", "no Sec-WebSocket-Key"
+        elif SUBPROTOCOL not in offered:
+            problem = "400 Bad Request", f"subprotocol {SUBPROTOCOL} is required"
+        elif len(self.clients) >= self.max_clients:
+            full = f"{self.max_clients} clients already (viz.max_clients)"
+            problem = "503 Service Unavailable", full
+        if problem:
+            self.rejected += 1
+            status, why = problem
+            body = why.encode()
+            writer.write(
+                f"HTTP/1.1 {status}\r\nContent-Type: text/plain\r\nContent-Length: {len(body)}\r\n"
+                f"Connection: close\r\n\r\n".encode()
+                + body
+            )
+            await writer.drain()
+            return False
+        writer.write(
+            (
+                "HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                f"Sec-WebSocket-Accept: {accept_key(headers['sec-websocket-key'])}\r\n"
+                f"Sec-WebSocket-Protocol: {SUBPROTOCOL}\r\n\r\n"
+            ).encode()
+        )
+        return True
+
+    async def _serve(self, reader: asyncio.StreamReader, client: _Client) -> None:
+        parts: list[bytes] = []
+        kind = 0
+        while True:
+            fin, opcode, payload = await read_frame(reader)
+            if opcode == OP_CLOSE:
+                client.send(OP_CLOSE, payload[:2])
+                return
+            if opcode == OP_PING:
+                client.send(OP_PONG, payload)
+                continue
+            if opcode == OP_PONG:
+                continue
+            if opcode in (OP_TEXT, OP_BINARY):
+                parts, kind = [payload], opcode
+            elif opcode == 0 and parts:
+                parts.append(payload)
+            else:
+                raise ProtocolError(f"unexpected opcode {opcode}")
+            if sum(len(p) for p in parts) > MAX_CLIENT_FRAME:
+                raise ProtocolError("message over the size limit")
+            if fin:
+                data = b"".join(parts)
+                parts = []
+                if kind == OP_TEXT:
+                    self._on_text(client, data)
+                else:
+                    self._reject(client, "binary client messages are not supported")
+
+    def _reject(self, client: _Client, why: str) -> None:
+        self.rejected += 1
+        client.status(STATUS_WARNING, why)
+
+    def _on_text(self, client: _Client, data: bytes) -> None:
+        try:
+            message = json.loads(data)
+            op = message["op"]
+            if op == "subscribe":
+                for sub in message["subscriptions"]:
+                    sub_id, channel_id = int(sub["id"]), int(sub["channelId"])
+                    if channel_id not in self.topics:
+                        self._reject(client, f"no channel {channel_id}")
+                    elif sub_id in client.subscriptions:
+                        self._reject(client, f"subscription id {sub_id} is in use")
+                    else:
+                        client.subscriptions[sub_id] = channel_id
+            elif op == "unsubscribe":
+                for sub_id in message["subscriptionIds"]:
+                    client.subscriptions.pop(int(sub_id), None)
+            else:
+                self._reject(client, f"op {op!r} is not supported by this server")
+        except (ValueError, KeyError, TypeError) as exc:
+            self._reject(client, f"bad message: {type(exc).__name__}: {exc}")
