@@ -38,6 +38,8 @@ def test_bench_loop_with_a_foxglove_client_prints_both_windows(
         assert viz[window]["seconds"] >= 1.5
         assert viz[window]["lateness_p99_us"] >= viz[window]["lateness_p50_us"] >= 0
         assert viz[window]["cpu_pct"] > 0
+        parts = viz[window]["tick_thread_cpu_pct"] + viz[window]["event_loop_cpu_pct"]
+        assert 0 < parts <= viz[window]["cpu_pct"] + 0.5  # the threads' shares of the total
     # The client was really there: 8 tick topics (the mock buses have no mocap) in the two
     # client windows, half the run; half of that is the floor.
     assert viz["client_messages"] >= 8 * 0.5 * figures["ticks"] * 0.5

@@ -4,6 +4,7 @@ to the same columns."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -60,14 +61,22 @@ def test_mcap_round_trip_bit_for_bit(tmp_path: Path) -> None:
     assert r.header["version"] == 2
 
 
+def _not_json(constant: str) -> None:
+    raise ValueError(f"{constant} is not JSON")
+
+
 def test_the_reference_reader_sees_the_channels_metadata_and_config(tmp_path: Path) -> None:
     _record(tmp_path / "r", "mcap")
     with open(tmp_path / "r" / "recording.mcap", "rb") as f:
         reader = make_reader(f, validate_crcs=True)
         summary = reader.get_summary()
+        messages = [m.data for _s, _c, m in reader.iter_messages()]
         metadata = {m.name: m.metadata for m in reader.iter_metadata()}
         attachments = {a.name: a.data for a in reader.iter_attachments()}
     topics = {c.topic: summary.schemas[c.schema_id] for c in summary.channels.values()}
+    assert len(messages) == 40 * 8 + 10
+    for data in messages:  # strict JSON for other tools: no NaN/Infinity, null instead
+        json.loads(data, parse_constant=_not_json)
     assert set(topics) == {t.topic for t in TOPICS}
     assert all(s.encoding == "jsonschema" for s in topics.values())
     assert metadata["tailctl-recording"]["protocol"] == '"paper"'

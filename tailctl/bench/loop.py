@@ -85,6 +85,8 @@ class _Window:
 
     wall_s: float
     cpu_s: float
+    tick_cpu_s: float  # the tick thread's share
+    loop_cpu_s: float  # the asyncio thread's share (network, live view)
     first: int
     last: int
 
@@ -98,6 +100,8 @@ def _window_figures(windows: list[_Window], lateness_s: np.ndarray) -> dict[str,
         "lateness_p50_us": round(float(np.percentile(lat, 50)), 1),
         "lateness_p99_us": round(float(np.percentile(lat, 99)), 1),
         "cpu_pct": round(100.0 * sum(w.cpu_s for w in windows) / wall, 2),
+        "tick_thread_cpu_pct": round(100.0 * sum(w.tick_cpu_s for w in windows) / wall, 2),
+        "event_loop_cpu_pct": round(100.0 * sum(w.loop_cpu_s for w in windows) / wall, 2),
     }
 
 
@@ -191,6 +195,7 @@ def bench_loop(
             nonlocal drained
             first, wall0 = len(daemon.loop.lateness_s), time.monotonic()
             cpu0 = _cpu_s() - sender.cpu_s
+            tick0, loop0 = daemon.loop.cpu_s, time.thread_time()
             while (left := span_s - (time.monotonic() - wall0)) > 0:
                 await asyncio.sleep(min(0.1, left))
                 with_data = True
@@ -201,7 +206,9 @@ def bench_loop(
                     except BlockingIOError:
                         with_data = False
             cpu = _cpu_s() - sender.cpu_s - cpu0
-            return _Window(time.monotonic() - wall0, cpu, first, len(daemon.loop.lateness_s))
+            tick, loop = daemon.loop.cpu_s - tick0, time.thread_time() - loop0
+            wall = time.monotonic() - wall0
+            return _Window(wall, cpu, tick, loop, first, len(daemon.loop.lateness_s))
 
         windows: dict[str, list[_Window]] = {"without_client": [], "with_client": []}
         client_messages = 0

@@ -38,25 +38,26 @@ EXTRA_COLUMNS: dict[str, tuple[str, tuple[int, ...]]] = {
 }
 
 
-def _num(value: Any) -> float | None:
+def _f(value: Any) -> str:
+    """One JSON number (``repr`` round-trips a float exactly), or null."""
     v = float(value)
-    return v if math.isfinite(v) else None
+    return repr(v) if math.isfinite(v) else "null"
 
 
-def _count(value: Any) -> int | None:
+def _count(value: Any) -> str:
     v = float(value)
-    return int(v) if math.isfinite(v) else None
+    return str(int(v)) if math.isfinite(v) else "null"
 
 
-def _nums(values: Any) -> list[float | None]:
+def _fs(values: Any) -> str:
     a = values.tolist() if isinstance(values, np.ndarray) else [float(v) for v in values]
     if all(map(math.isfinite, a)):  # the common case, and the cheap one
-        return a
-    return [v if math.isfinite(v) else None for v in a]
+        return "[" + ",".join(map(repr, a)) + "]"
+    return "[" + ",".join(repr(v) if math.isfinite(v) else "null" for v in a) + "]"
 
 
-def _point(p: Any) -> dict[str, float | None]:
-    return {"y": _num(p[0]), "z": _num(p[1])}
+def _point(p: Any) -> str:
+    return f'{{"y":{_f(p[0])},"z":{_f(p[1])}}}'
 
 
 def _back(v: float | None) -> float:
@@ -91,15 +92,26 @@ class Topic:
     topic: str
     schema_name: str
     properties: dict[str, Any]
-    encode: Callable[[Row], dict[str, Any]]
+    encode: Callable[[Row], str]  # the JSON text (formatted directly: the live view's hot path)
     decode: Callable[[Mapping[str, Any], Columns], None]
 
     def schema(self) -> str:
         return json.dumps({"type": "object", "properties": self.properties}, sort_keys=True)
 
 
-def _stamp(row: Row) -> dict[str, Any]:
-    return {"t": float(row["t"]), "tick": int(row["tick"])}
+def _stamp(row: Row) -> str:
+    return f'"t":{float(row["t"])!r},"tick":{int(row["tick"])}'
+
+
+def _valves(row: Row) -> str:
+    bits = int(row["valves"])
+    return f'{{{_stamp(row)},"bits":{bits},"drive":[{",".join(map(str, _drive(bits)))}]}}'
+
+
+def _state(row: Row) -> str:
+    state = int(row["state"])
+    name, reason = STATE_NAMES[state], json.dumps(str(row["reason"]))
+    return f'{{{_stamp(row)},"state":{state},"name":"{name}","reason":{reason}}}'
 
 
 def _put(cols: Columns, **values: Any) -> None:
@@ -112,14 +124,14 @@ TICK_TOPICS: tuple[Topic, ...] = (
         "/tail/pressure",
         "tailctl.Pressure",
         {**STAMP, "kpa": _array(NUM, "measured chamber pressure, kPa abs")},
-        lambda r: {**_stamp(r), "kpa": _nums(r["kpa"])},
+        lambda r: f'{{{_stamp(r)},"kpa":{_fs(r["kpa"])}}}',
         lambda m, c: _put(c, t=m["t"], tick=m["tick"], kpa=[_back(v) for v in m["kpa"]]),
     ),
     Topic(
         "/tail/setpoint",
         "tailctl.Setpoint",
         {**STAMP, "kpa": _array(NUM, "set-point, kPa abs (null = none)")},
-        lambda r: {**_stamp(r), "kpa": _nums(r["setpoint"])},
+        lambda r: f'{{{_stamp(r)},"kpa":{_fs(r["setpoint"])}}}',
         lambda m, c: _put(c, setpoint=[_back(v) for v in m["kpa"]]),
     ),
     Topic(
@@ -130,55 +142,49 @@ TICK_TOPICS: tuple[Topic, ...] = (
             "bits": {**INT, "description": "bit k inflate k open, bit 10+k deflate k open"},
             "drive": _array(INT, "+1 inflate open, -1 deflate open, 0 shut"),
         },
-        lambda r: {**_stamp(r), "bits": int(r["valves"]), "drive": _drive(int(r["valves"]))},
+        _valves,
         lambda m, c: _put(c, valves=m["bits"]),
     ),
     Topic(
         "/tail/target",
         "tailctl.Target",
         {**STAMP, "y": NUM, "z": NUM},
-        lambda r: {**_stamp(r), **_point(r["target"])},
+        lambda r: f'{{{_stamp(r)},"y":{_f(r["target"][0])},"z":{_f(r["target"][1])}}}',
         lambda m, c: _put(c, target=_unpoint(m)),
     ),
     Topic(
         "/tail/tip",
         "tailctl.Tip",
         {**STAMP, "estimate": POINT, "mocap": POINT},
-        lambda r: {**_stamp(r), "estimate": _point(r["estimate"]), "mocap": _point(r["mocap"])},
+        lambda r: (
+            f'{{{_stamp(r)},"estimate":{_point(r["estimate"])},"mocap":{_point(r["mocap"])}}}'
+        ),
         lambda m, c: _put(c, estimate=_unpoint(m["estimate"]), mocap=_unpoint(m["mocap"])),
     ),
     Topic(
         "/tail/state",
         "tailctl.State",
         {**STAMP, "state": INT, "name": {"type": "string"}, "reason": {"type": "string"}},
-        lambda r: {
-            **_stamp(r),
-            "state": int(r["state"]),
-            "name": STATE_NAMES[int(r["state"])],
-            "reason": str(r["reason"]),
-        },
+        _state,
         lambda m, c: _put(c, state=m["state"], reason=m["reason"]),
     ),
     Topic(
         "/tail/loop",
         "tailctl.Loop",
         {**STAMP, "lateness_us": NUM, "skipped": INT},
-        lambda r: {
-            **_stamp(r),
-            "lateness_us": _num(r["lateness_us"]),
-            "skipped": _count(r["skipped"]),
-        },
+        lambda r: (
+            f'{{{_stamp(r)},"lateness_us":{_f(r["lateness_us"])},"skipped":{_count(r["skipped"])}}}'
+        ),
         lambda m, c: _put(c, lateness_us=_back(m["lateness_us"]), skipped=_back(m["skipped"])),
     ),
     Topic(
         "/tail/drops",
         "tailctl.Drops",
         {**STAMP, "net": INT, "telemetry": INT},
-        lambda r: {
-            **_stamp(r),
-            "net": _count(r["net_drops"]),
-            "telemetry": _count(r["telemetry_drops"]),
-        },
+        lambda r: (
+            f'{{{_stamp(r)},"net":{_count(r["net_drops"])},'
+            f'"telemetry":{_count(r["telemetry_drops"])}}}'
+        ),
         lambda m, c: _put(c, net_drops=_back(m["net"]), telemetry_drops=_back(m["telemetry"])),
     ),
 )
@@ -187,7 +193,7 @@ MOCAP_TOPIC = Topic(
     "/tail/mocap",
     "tailctl.Mocap",
     {"t": STAMP["t"], "y": NUM, "z": NUM},
-    lambda r: {"t": float(r["t"]), **_point(r["yz"])},
+    lambda r: f'{{"t":{float(r["t"])!r},"y":{_f(r["yz"][0])},"z":{_f(r["yz"][1])}}}',
     lambda m, c: _put(c, t=m["t"], yz=_unpoint(m)),
 )
 
@@ -202,7 +208,7 @@ def channel_specs() -> list[ChannelSpec]:
 
 
 def encode(topic: Topic, row: Row) -> bytes:
-    return json.dumps(topic.encode(row), separators=(",", ":")).encode()
+    return topic.encode(row).encode()
 
 
 class Clock:

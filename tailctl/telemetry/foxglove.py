@@ -3,8 +3,8 @@
 Why our own (RFC 6455 framing and the Foxglove spec are small): it needs no package on the
 Pi's core install, runs on the daemon's own event loop, and its back-pressure is ours. The
 tick thread only appends its row to a deque (`offer`); a task on the event loop drains it
-every `PUMP_S`, JSON-encodes each subscribed topic once and queues one binary Message Data
-frame per subscriber without waiting. A client whose send buffer is over
+every `PUMP_S`, JSON-encodes each subscribed topic once and queues the binary Message Data
+frames of a client in one write, without waiting. A client whose send buffer is over
 ``viz.client_buffer_kb`` loses messages (counted in ``dropped``), never the tick.
 
 What is spoken: the HTTP upgrade (``Sec-WebSocket-Protocol: foxglove.websocket.v1``),
@@ -91,13 +91,18 @@ class _Client:
         self.dropped = 0
 
     def send(self, opcode: int, payload: bytes) -> bool:
+        return self.send_frames([frame(opcode, payload)])
+
+    def send_frames(self, frames: list[bytes]) -> bool:
+        """Queue frames in one write (one send call, not one a message); a client over its
+        buffer loses them all, counted."""
         if self.writer.is_closing():
             return False
         if self.writer.transport.get_write_buffer_size() > self.buffer_bytes:
-            self.dropped += 1
+            self.dropped += len(frames)
             return False
-        self.writer.write(frame(opcode, payload))
-        self.sent += 1
+        self.writer.write(b"".join(frames))
+        self.sent += len(frames)
         return True
 
     def send_json(self, message: Mapping[str, Any]) -> None:
@@ -183,27 +188,34 @@ class FoxgloveServer:
             self.flush()
 
     def flush(self) -> None:
-        """Encode and queue every row offered since the last flush (subscribed topics only)."""
+        """Encode every row offered since the last flush (subscribed topics only, each once)
+        and queue it, one write per client."""
         rows, mocap = self._rows, self._mocap
-        wanted: dict[int, list[tuple[_Client, int]]] = {}
+        wanted: dict[int, list[tuple[_Client, bytes]]] = {}
         for client in self.clients:
             for sub_id, channel_id in client.subscriptions.items():
-                wanted.setdefault(channel_id, []).append((client, sub_id))
-        while rows or mocap:
-            source = rows if rows else mocap
-            row = source.popleft()
-            for channel_id, topic in self.topics.items():
-                if (topic is channels.MOCAP_TOPIC) != (source is mocap):
+                head = struct.pack("<BI", MESSAGE_DATA, sub_id)
+                wanted.setdefault(channel_id, []).append((client, head))
+        Job = tuple[channels.Topic, list[tuple[_Client, bytes]]]
+        tick_jobs: list[Job] = []
+        mocap_jobs: list[Job] = []
+        for channel_id, targets in wanted.items():
+            topic = self.topics[channel_id]
+            (mocap_jobs if topic is channels.MOCAP_TOPIC else tick_jobs).append((topic, targets))
+        batches: dict[_Client, list[bytes]] = {}
+        for source, todo in ((rows, tick_jobs), (mocap, mocap_jobs)):
+            while source:
+                row = source.popleft()
+                if not todo:
                     continue
-                targets = wanted.get(channel_id)
-                if not targets:
-                    continue
-                head = struct.pack("<Q", self.clock.ns(float(row["t"])))
-                payload = channels.encode(topic, row)
-                for client, sub_id in targets:
-                    data = struct.pack("<BI", MESSAGE_DATA, sub_id) + head + payload
-                    if client.send(OP_BINARY, data):
-                        self.sent += 1
+                stamp = struct.pack("<Q", self.clock.ns(float(row["t"])))
+                for topic, targets in todo:
+                    body = stamp + channels.encode(topic, row)
+                    for client, head in targets:
+                        batches.setdefault(client, []).append(frame(OP_BINARY, head + body))
+        for client, frames in batches.items():
+            if client.send_frames(frames):
+                self.sent += len(frames)
 
     # ---- one connection
 
