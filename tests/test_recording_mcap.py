@@ -126,3 +126,14 @@ def test_a_foreign_mcap_file_is_refused(tmp_path: Path) -> None:
     (tmp_path / "y.mcap").write_bytes(data)
     with pytest.raises(RecordingError, match="not a tailctl recording"):
         read_recording(tmp_path / "y.mcap")
+
+
+def test_a_row_the_writer_cannot_encode_is_kept_as_the_error(tmp_path: Path) -> None:
+    """The writer thread never dies silently: what stopped it is in ``error``."""
+    rec = Recorder(tmp_path / "r", chunk_s=0.02)
+    rec.tick_row(**_row(0, 0.0))
+    rec.tick_row(**{**_row(1, 0.02), "state": 99})  # no such state: cannot be named
+    rec.tick_row(**_row(2, 0.04))
+    rec.close()
+    assert isinstance(rec.error, IndexError) and rec.chunks_written == 1
+    assert read_recording(tmp_path / "r").ticks["tick"].tolist() == [0]

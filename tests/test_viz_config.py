@@ -3,6 +3,9 @@
 
 from __future__ import annotations
 
+import asyncio
+import socket
+
 import pytest
 
 from tailctl.config import ConfigError, from_dict
@@ -44,3 +47,22 @@ def test_null_means_the_callers_default(enabled: bool | None, default: bool, wan
         assert Runtime(cfg, hardware, viz_default=default).viz_wanted is wanted
     finally:
         hardware.close()
+
+
+def test_a_taken_port_leaves_the_daemon_without_the_live_view() -> None:
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        cfg = from_dict(
+            {"hardware": {"backend": "mock"}, "viz": {"bind": "127.0.0.1", "port": port}}
+        )
+        hardware = open_hardware(cfg)
+        try:
+            runtime = Runtime(cfg, hardware, viz_default=True)
+            asyncio.run(runtime._start_viz())
+        finally:
+            hardware.close()
+    assert runtime.viz is None
+    assert runtime.viz_error.startswith(f"cannot listen on 127.0.0.1:{port}")
+    assert runtime.status()["viz"] == {"error": runtime.viz_error}

@@ -123,6 +123,8 @@ def _status(args: argparse.Namespace) -> int:
     print(f"switches   {status.get('valve_switches')}")
     if "recorder" in status:
         print(f"recorder   {status['recorder']}")
+    if "viz" in status:
+        print(f"live view  {status['viz']}")
     return EXIT_OK
 
 

@@ -250,11 +250,11 @@ class Recorder:
                 continue
             try:
                 self.chunks_written += self._sink.write(*item)
-            except OSError as exc:
+            except Exception as exc:  # disk full, or a row that cannot be encoded: kept
                 self.error = exc
         try:
             self._sink.close()
-        except OSError as exc:
+        except Exception as exc:
             self.error = self.error or exc
 
     def close(self) -> None:
