@@ -1,9 +1,10 @@
 """YAML → frozen, typed configuration, validated with errors that name the key path.
 
 Each section is a frozen dataclass whose defaults describe a Raspberry Pi wired as DESIGN §3
-says. Field metadata carries the bounds (``span``) and allowed values (``choices``); the
-loader walks the dataclasses, so a new key needs only a field here. Unknown keys, wrong types
-and out-of-range values raise `ConfigError` with the path (``valves.map[3].inflate``).
+says. Field metadata carries the bounds (``span``) and allowed values (``choice``); the
+builder in `tailctl.schema` walks the dataclasses, so a new key needs only a field here, and
+the checks across fields (pins used twice, a CONVST clash) are here. Errors are `ConfigError`
+with the path (``valves.map[3].inflate``).
 """
 
 from __future__ import annotations
@@ -11,34 +12,15 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import ipaddress
-import math
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import yaml
 
+from tailctl.schema import ConfigError, build, choice, describe, span
+
 N_CHANNELS = 10
-T = TypeVar("T")
-
-
-class ConfigError(ValueError):
-    """A configuration value that cannot be used; the message starts with its key path."""
-
-    def __init__(self, path: str, message: str) -> None:
-        super().__init__(f"{path}: {message}" if path else message)
-        self.path = path
-
-
-def span(lo: float, hi: float, unit: str = "", **kw: Any) -> Any:
-    """A field bounded to [lo, hi]; ``unit`` words the error (``pin 17 out of range 0..15``)."""
-    return field(metadata={"span": (lo, hi), "unit": unit}, **kw)
-
-
-def choice(*values: Any, default: Any) -> Any:
-    return field(default=default, metadata={"choices": values})
 
 
 # --------------------------------------------------------------------------------- hardware
@@ -254,6 +236,22 @@ class RecorderConfig:
     enabled: bool = False
     dir: str = "/var/lib/tailctl/recordings"
     chunk_s: float = span(0.05, 60.0, "s", default=1.0)
+    # mcap: one recording.mcap (Foxglove, PlotJuggler, mcap tools); npz: format-1 chunk files.
+    format: str = choice("mcap", "npz", default="mcap")
+
+
+@dataclass(frozen=True)
+class VizConfig:
+    """Live view: a Foxglove WebSocket server (`tailctl.telemetry.foxglove`)."""
+
+    # null = on with `run --sim` and `demo`, off otherwise (the service).
+    enabled: bool | None = None
+    bind: str = "0.0.0.0"
+    # 0 = any free port (tests); the bound port is logged as viz.listening.
+    port: int = span(0, 65_535, "port", default=8765)
+    max_clients: int = span(1, 32, "clients", default=4)
+    # A client whose unsent data exceeds this loses messages (counted) instead of queueing.
+    client_buffer_kb: int = span(16, 65_536, "KiB", default=1024)
 
 
 @dataclass(frozen=True)
@@ -277,6 +275,7 @@ class Config:
     mount: MountConfig = field(default_factory=MountConfig)
     ppc: PPCConfig = field(default_factory=PPCConfig)
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
+    viz: VizConfig = field(default_factory=VizConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
     # Where the file came from, so relative paths in it resolve beside it.
     source: str | None = field(default=None, metadata={"internal": True})
@@ -290,84 +289,6 @@ class Config:
 
 
 # ----------------------------------------------------------------------------------- loader
-
-
-def _describe(value: Any) -> str:
-    text = repr(value)
-    return text if len(text) <= 60 else text[:57] + "..."
-
-
-def _type_name(tp: Any) -> str:
-    return getattr(tp, "__name__", str(tp))
-
-
-def _convert(tp: Any, value: Any, path: str) -> Any:
-    origin = typing.get_origin(tp)
-    if origin in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
-        if value is None:
-            return None
-        return _convert(args[0], value, path)
-    if origin is tuple:
-        if not isinstance(value, list | tuple):
-            raise ConfigError(path, f"expected a list, got {_describe(value)}")
-        (item_tp, _ellipsis) = typing.get_args(tp)
-        return tuple(_convert(item_tp, v, f"{path}[{i}]") for i, v in enumerate(value))
-    if dataclasses.is_dataclass(tp):
-        if not isinstance(value, dict):
-            raise ConfigError(path, f"expected a mapping, got {_describe(value)}")
-        return _build(tp, value, path)
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(path, f"expected true or false, got {_describe(value)}")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(path, f"expected an integer, got {_describe(value)}")
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(path, f"expected a number, got {_describe(value)}")
-        if not math.isfinite(value):
-            raise ConfigError(path, f"expected a finite number, got {_describe(value)}")
-        return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(path, f"expected a string, got {_describe(value)}")
-        return value
-    raise ConfigError(path, f"unsupported type {_type_name(tp)}")  # pragma: no cover
-
-
-def _check_field(f: dataclasses.Field[Any], value: Any, path: str) -> None:
-    if "span" in f.metadata and value is not None:
-        lo, hi = f.metadata["span"]
-        if not lo <= value <= hi:
-            unit = f.metadata.get("unit") or "value"
-            shown = f"{value:#04x}" if unit == "address" else f"{value:g}"
-            bounds = f"{lo:#04x}..{hi:#04x}" if unit == "address" else f"{lo:g}..{hi:g}"
-            raise ConfigError(path, f"{unit} {shown} out of range {bounds}")
-    if "choices" in f.metadata and value not in f.metadata["choices"]:
-        allowed = ", ".join(str(c) for c in f.metadata["choices"])
-        raise ConfigError(path, f"{_describe(value)} is not one of: {allowed}")
-
-
-def _build(cls: type[T], data: dict[str, Any], path: str) -> T:
-    hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls) if not f.metadata.get("internal")}  # type: ignore[arg-type]
-    for key in data:
-        if key not in fields:
-            where = f"{path}.{key}" if path else str(key)
-            valid = ", ".join(fields)
-            raise ConfigError(where, f"unknown key (valid keys here: {valid})")
-    kwargs: dict[str, Any] = {}
-    for name, f in fields.items():
-        if name not in data:
-            continue
-        where = f"{path}.{name}" if path else name
-        value = _convert(hints[name], data[name], where)
-        _check_field(f, value, where)
-        kwargs[name] = value
-    return cls(**kwargs)
 
 
 def _validate(cfg: Config) -> None:
@@ -442,8 +363,8 @@ def from_dict(data: dict[str, Any] | None, source: str | None = None) -> Config:
     if data is None:
         data = {}
     if not isinstance(data, dict):
-        raise ConfigError("", f"the top level must be a mapping, got {_describe(data)}")
-    cfg = _build(Config, data, "")
+        raise ConfigError("", f"the top level must be a mapping, got {describe(data)}")
+    cfg = build(Config, data, "")
     cfg = dataclasses.replace(cfg, source=source)
     _validate(cfg)
     return cfg

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "tailctl"
-RUNTIME = ("config", "hal", "control", "net", "telemetry", "daemon", "ppc", "deploy")
+RUNTIME = ("config", "schema", "hal", "control", "net", "telemetry", "daemon", "ppc", "deploy")
 TOOLS = ("bench", "checks")
 OFFLINE = ("sim", "learn", "evaluation", "checks.twin_bench")
 FRONT = ("cli", "commands", "__main__")

@@ -38,7 +38,11 @@ def _recorder(cfg: Config, record: str | None) -> Recorder | None:
     else:
         path = cfg.resolve(cfg.recorder.dir) / time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
     return Recorder(
-        path, recording_header(cfg), chunk_s=cfg.recorder.chunk_s, rate_hz=cfg.control.rate_hz
+        path,
+        recording_header(cfg),
+        chunk_s=cfg.recorder.chunk_s,
+        rate_hz=cfg.control.rate_hz,
+        format=cfg.recorder.format,
     )
 
 
@@ -58,7 +62,12 @@ def _run(args: argparse.Namespace) -> int:
             pipeline, why_not = pipeline_or_reason(cfg)
             recorder = _recorder(cfg, args.record)
             runtime = Runtime(
-                cfg, hardware, pipeline=pipeline, ppc_unavailable=why_not, recorder=recorder
+                cfg,
+                hardware,
+                pipeline=pipeline,
+                ppc_unavailable=why_not,
+                recorder=recorder,
+                viz_default=args.sim,
             )
             if args.sim:
                 inputs = runtime.daemon.inputs
@@ -120,6 +129,8 @@ def _status(args: argparse.Namespace) -> int:
     print(f"switches   {status.get('valve_switches')}")
     if "recorder" in status:
         print(f"recorder   {status['recorder']}")
+    if "viz" in status:
+        print(f"live view  {status['viz']}")
     return EXIT_OK
 
 
@@ -189,7 +200,9 @@ def _bench_loop(args: argparse.Namespace) -> int:
         if pipeline is None:
             raise UsageError(f"bench loop --input target: {why_not}")
     logs.configure("warning", "json")
-    figures = bench_loop(cfg, args.seconds, args.rate, args.realtime, pipeline=pipeline)
+    figures = bench_loop(
+        cfg, args.seconds, args.rate, args.realtime, pipeline=pipeline, viz_client=args.viz_client
+    )
     logs.flush()
     if args.json:
         print(json.dumps(figures))
@@ -241,5 +254,10 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         choices=("pressure", "target"),
         default="pressure",
         help="PRESSURE set-points (UDP → valve latency), or TARGET chunks with the PPC on",
+    )
+    p.add_argument(
+        "--viz-client",
+        action="store_true",
+        help="live view on; windows A B A B without / with a subscribed Foxglove client",
     )
     p.set_defaults(func=_bench_loop)
