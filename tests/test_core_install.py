@@ -91,14 +91,15 @@ class RunningDaemon:
             if line.startswith("{"):
                 yield json.loads(line)
 
-    def port(self, timeout: float = 30.0) -> int:
+    def port(self, event: str = "net.listening", timeout: float = 30.0) -> int:
+        """The port of the server whose ``event`` says where it listens (UDP, or the viz)."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline and self.proc.poll() is None:
             for e in self.events():
-                if e.get("event") == "net.listening":
+                if e.get("event") == event:
                     return int(e["address"].rsplit(":", 1)[1])
             time.sleep(0.05)
-        raise AssertionError(f"the daemon never listened; stderr: {''.join(self.lines[-20:])}")
+        raise AssertionError(f"no {event} event; stderr: {''.join(self.lines[-20:])}")
 
     def status(self, argv: list[str]) -> dict:
         """`tailctl status --json` run with ``argv`` (which install's CLI) against this daemon."""
@@ -175,8 +176,7 @@ def test_core_daemon_serves_the_live_view_and_records_mcap(core: Path, tmp_path:
     daemon = RunningDaemon([str(core / "tailctl")], tmp_path, cfg)
     try:
         daemon.port()
-        (listening,) = [e for e in daemon.events() if e.get("event") == "viz.listening"]
-        port = int(listening["address"].rsplit(":", 1)[1])
+        port = daemon.port("viz.listening")
         with FoxgloveClient("127.0.0.1", port) as client:
             assert client.recv_json()["op"] == "serverInfo"
             assert client.recv_json()["op"] == "advertise"
