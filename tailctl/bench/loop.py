@@ -185,7 +185,8 @@ def bench_loop(
 
     async def main() -> int:
         task = asyncio.ensure_future(runtime.run())
-        while runtime.publisher is None:
+        # Started: the publisher exists, and the live view listens (or has said why not).
+        while runtime.publisher is None or (viz_client and not (runtime.viz or runtime.viz_error)):
             await asyncio.sleep(0.01)
         sender = _Sender(runtime.server.address, rate_hz, stop, targets)
         sender.start()
@@ -211,27 +212,30 @@ def bench_loop(
             return _Window(wall, cpu, tick, loop, first, len(daemon.loop.lateness_s))
 
         windows: dict[str, list[_Window]] = {"without_client": [], "with_client": []}
-        client_messages = 0
-        if viz_client:
-            assert runtime.viz is not None, runtime.viz_error
-            span = seconds / 4
-            for name in ("without_client", "with_client") * 2:
-                client = None
-                if name == "with_client":
-                    client = await _start_client(runtime.viz.address, span)
-                windows[name].append(await measure(span))
-                if client is not None:
-                    out, _ = await client.communicate()
-                    client_messages += sum(json.loads(out)["messages"].values())
-            all_windows = [w for ws in windows.values() for w in ws]
-        else:
-            all_windows = [await measure(seconds)]
+        try:  # however the measuring ends, the daemon is stopped (its thread would hang on)
+            client_messages = 0
+            if viz_client:
+                if runtime.viz is None:
+                    raise RuntimeError(f"bench loop --viz-client: {runtime.viz_error}")
+                span = seconds / 4
+                for name in ("without_client", "with_client") * 2:
+                    client = None
+                    if name == "with_client":
+                        client = await _start_client(runtime.viz.address, span)
+                    windows[name].append(await measure(span))
+                    if client is not None:
+                        out, _ = await client.communicate()
+                        client_messages += sum(json.loads(out)["messages"].values())
+                all_windows = [w for ws in windows.values() for w in ws]
+            else:
+                all_windows = [await measure(seconds)]
+        finally:
+            stop.set()
+            sender.join()
+            daemon.inputs.request_stop("bench done")
+            code = await task
         wall = sum(w.wall_s for w in all_windows)
         cpu = sum(w.cpu_s for w in all_windows)
-        stop.set()
-        sender.join()
-        daemon.inputs.request_stop("bench done")
-        code = await task
         lat = np.fromiter(daemon.loop.lateness_s, float)[WARMUP_TICKS:] * 1e6
         udp = np.asarray(latencies) * 1e6
         figures.update(
