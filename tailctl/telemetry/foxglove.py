@@ -35,7 +35,10 @@ log = structlog.get_logger("tailctl.viz")
 
 SUBPROTOCOL = "foxglove.websocket.v1"
 WS_GUID = b"258EAFA5-E914-47DA-95CA-C5AB0DC85B11"
-PUMP_S = 0.02
+# Flush period. A send to a client is the dearest part (≈ 150 µs of daemon CPU each on
+# loopback, cProfile in `bench loop --viz-client`): 2–3 ticks a write halve the client's cost
+# against 20 ms, and 50 ms is still live to the eye; every sample is sent.
+PUMP_S = 0.05
 MAX_CLIENT_FRAME = 64 * 1024
 HANDSHAKE_TIMEOUT_S = 5.0
 OP_TEXT, OP_BINARY, OP_CLOSE, OP_PING, OP_PONG = 0x1, 0x2, 0x8, 0x9, 0xA
