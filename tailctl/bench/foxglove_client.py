@@ -42,7 +42,6 @@ class FoxgloveClient:
             self._fill()
         head, self._buf = self._buf.split(b"\r\n\r\n", 1)
         lines = head.decode("latin-1").split("\r\n")
-        self.status_line = lines[0]
         fields = (x.partition(":") for x in lines[1:])
         headers = {k.strip().lower(): v.strip() for k, _, v in fields}
         expected = base64.b64encode(hashlib.sha1(key.encode() + _GUID).digest()).decode()

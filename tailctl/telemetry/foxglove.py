@@ -43,7 +43,7 @@ MAX_CLIENT_FRAME = 64 * 1024
 HANDSHAKE_TIMEOUT_S = 5.0
 OP_TEXT, OP_BINARY, OP_CLOSE, OP_PING, OP_PONG = 0x1, 0x2, 0x8, 0x9, 0xA
 MESSAGE_DATA = 0x01
-STATUS_INFO, STATUS_WARNING, STATUS_ERROR = 0, 1, 2
+STATUS_WARNING, STATUS_ERROR = 1, 2
 
 
 class ProtocolError(Exception):
@@ -67,22 +67,20 @@ def frame(opcode: int, payload: bytes) -> bytes:
     return head + payload
 
 
-async def read_frame(reader: asyncio.StreamReader, masked: bool = True) -> tuple[bool, int, bytes]:
-    """(fin, opcode, payload) of the next frame; client frames must be masked (§5.1)."""
+async def read_frame(reader: asyncio.StreamReader) -> tuple[bool, int, bytes]:
+    """(fin, opcode, payload) of the next client frame; client frames are masked (§5.1)."""
     b0, b1 = await reader.readexactly(2)
     n = b1 & 0x7F
     if n == 126:
         (n,) = struct.unpack("!H", await reader.readexactly(2))
     elif n == 127:
         (n,) = struct.unpack("!Q", await reader.readexactly(8))
-    if bool(b1 & 0x80) != masked:
-        raise ProtocolError("client frames must be masked" if masked else "masked server frame")
-    if n > MAX_CLIENT_FRAME and masked:
+    if not b1 & 0x80:
+        raise ProtocolError("client frames must be masked")
+    if n > MAX_CLIENT_FRAME:
         raise ProtocolError(f"frame of {n} bytes is over {MAX_CLIENT_FRAME}")
-    mask = await reader.readexactly(4) if masked else b""
-    payload = await reader.readexactly(n)
-    if masked:
-        payload = bytes(b ^ mask[i % 4] for i, b in enumerate(payload))
+    mask = await reader.readexactly(4)
+    payload = bytes(b ^ mask[i % 4] for i, b in enumerate(await reader.readexactly(n)))
     return bool(b0 & 0x80), b0 & 0x0F, payload
 
 
@@ -336,11 +334,12 @@ class FoxgloveServer:
                 if kind == OP_TEXT:
                     self._on_text(client, data)
                 else:
-                    self._reject(client, "binary client messages are not supported")
+                    self._reject(client, "binary client messages are not supported", STATUS_WARNING)
 
-    def _reject(self, client: _Client, why: str) -> None:
+    def _reject(self, client: _Client, why: str, level: int = STATUS_ERROR) -> None:
+        """Counted and told to the client (Foxglove shows status messages); the link stays."""
         self.rejected += 1
-        client.status(STATUS_WARNING, why)
+        client.status(level, why)
 
     def _on_text(self, client: _Client, data: bytes) -> None:
         try:
@@ -359,6 +358,6 @@ class FoxgloveServer:
                 for sub_id in message["subscriptionIds"]:
                     client.subscriptions.pop(int(sub_id), None)
             else:
-                self._reject(client, f"op {op!r} is not supported by this server")
+                self._reject(client, f"op {op!r} is not supported by this server", STATUS_WARNING)
         except (ValueError, KeyError, TypeError) as exc:
             self._reject(client, f"bad message: {type(exc).__name__}: {exc}")
