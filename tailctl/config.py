@@ -207,10 +207,15 @@ class NetConfig:
 class MountConfig:
     """Tail mounting on the quadruped (paper §V.A), mm in the torso frame at the COM."""
 
-    com_to_root_mm: tuple[float, ...] = (-300.0, 0.0, 0.0)
+    com_to_root_mm: tuple[float, ...] = (-222.0, 0.0, 0.0)
     root_to_tip_mm: tuple[float, ...] = (-240.0, 0.0, 0.0)
     # Tail-base Y along the torso's +Y (left) by default; true if the tail's Y points right.
     mirror_y: bool = False
+    # A TORSO datagram of one sample (the pose now) is extrapolated this far ahead at the rate
+    # fitted over the last rate_window_ms of samples, so the PPC's look-ahead sees the motion
+    # coming (0 = hold the pose; a plan of several samples is used as sent).
+    predict_ms: float = span(0.0, 1_000.0, "ms", default=200.0)
+    rate_window_ms: float = span(20.0, 2_000.0, "ms", default=200.0)
 
 
 @dataclass(frozen=True)

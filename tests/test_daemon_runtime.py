@@ -206,7 +206,8 @@ def test_fuzz_running_daemon_with_100k_datagrams():
     )
     # Target input without a PPC pipeline is refused and counted, one per accepted datagram.
     refused = daemon.inputs.refused["no-ppc"]
-    assert refused == gate.accepted["TARGET"] + gate.accepted["TORSO"]
+    targets = ("TARGET", "TORSO", "TARGET_WORLD")
+    assert refused == sum(gate.accepted[k] for k in targets)
     # The valves never had both valves of a channel open, and ended shut.
     assert interlock_violations(cfg, buses) == 0
     assert all_shut(cfg, buses)

@@ -116,25 +116,63 @@ def test_zero_torso_motion_needs_no_compensation() -> None:
     assert np.allclose(comp.targets(np.zeros((3, 2))), 0.0)
 
 
-def test_yaw_and_pitch_compensation_matches_the_lever_arm() -> None:
+def _arc_tip(yz: np.ndarray, length: float = 240.0) -> np.ndarray:
+    """Tip (x, y, z) of a constant-curvature tail of ``length`` bent to lateral offset yz."""
+    d, lo, hi = float(np.hypot(*yz)), 1e-9, 2.3
+    for _ in range(80):  # bisect length·(1 − cos φ)/φ = d (increasing on this range)
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if length * (1 - math.cos(mid)) / mid < d else (lo, mid)
+    return np.array([-length * math.sin(lo) / lo, yz[0], yz[1]])
+
+
+def test_yaw_and_pitch_compensation_puts_q_back_on_q0() -> None:
     mount = MountConfig(com_to_root_mm=(-300.0, 0.0, 0.0), root_to_tip_mm=(-240.0, 0.0, 0.0))
     comp = TorsoCompensation(mount, 200.0)
     (yaw,), (pitch,) = comp.targets([[13.0, 0.0]]), comp.targets([[0.0, 13.0]])
-    s = 540.0 * math.sin(math.radians(13.0))  # 121.5 mm: the paper's Y range is ±~110 mm
-    # Yawing left swings the tip right, so the tail moves left to keep Q at q0.
-    assert np.allclose(yaw, (s, 0.0))
-    # Nose down lifts the tip: the tail moves down.
-    assert np.allclose(pitch, (0.0, -s))
-    # q stays at q0: tip after rotation + compensation == initial tip (first order: exact in y, z).
+    s = 540.0 * math.sin(math.radians(13.0))  # the paper's first-order q1: 121.5 mm
+    # Yawing left swings the tip right, so the tail moves left to keep Q at q0; nose down
+    # lifts the tip, so the tail moves down. The bent tail is shorter and the target turns
+    # with the torso: the exact target is a few mm short of the paper's q1.
+    assert yaw[1] == pytest.approx(0.0, abs=1e-9) and 100.0 < yaw[0] < s - 3.0
+    assert pitch[0] == pytest.approx(0.0, abs=1e-9) and -s + 3.0 < pitch[1] < -100.0
+    t1 = np.array([-300.0, 0.0, 0.0])
+    for angles, target in (([13.0, 0.0], yaw), ([0.0, 13.0], pitch)):
+        r = rotation(np.array([angles[0]]), np.array([angles[1]]))[0]
+        world = r @ (t1 + _arc_tip(target)) - t1
+        assert np.allclose(world[1:], 0.0, atol=0.05)  # Q on q0 for an arc-shaped tail
+    # The paper's first-order q1 keeps the straight tail's tip at q0 exactly.
     q1 = comp.displacement([[13.0, 0.0]])[0]
     q = rotation(np.array([13.0]), np.array([0.0]))[0] @ np.array([-540.0, 0.0, 0.0])
     assert np.allclose(q + q1, [-540.0, 0.0, 0.0])
+
+
+def test_a_world_aim_is_composed_with_the_torso_pose() -> None:
+    comp = TorsoCompensation(MountConfig(com_to_root_mm=(-300.0, 0.0, 0.0)), 200.0)
+    aim = np.array([[20.0, -30.0]])
+    # At rest the world frame is the tail-base frame.
+    assert np.allclose(comp.targets([[0.0, 0.0]], aim), aim)
+    (target,) = comp.targets([[0.0, -8.0]], aim)
+    r = rotation(np.array([0.0]), np.array([-8.0]))[0]
+    t1 = np.array([-300.0, 0.0, 0.0])
+    assert np.allclose((r @ (t1 + _arc_tip(target)) - t1)[1:], aim[0], atol=0.05)
+
+
+def test_one_torso_sample_is_extrapolated_at_the_fitted_rate() -> None:
+    comp = TorsoCompensation(MountConfig(predict_ms=200.0, rate_window_ms=200.0), 200.0)
+    for k in range(10):  # yaw at 5 deg/s, stamped by the sender
+        chunk = comp.on_torso([[0.1 * k, 0.0]], now=0.02 * k, stamp_us=20_000 * k)
+    assert len(chunk) == 11  # now + 10 ticks ahead
+    yaw = 0.9 + 0.1 * np.arange(11)
+    assert np.allclose(chunk, comp.targets(np.column_stack((yaw, np.zeros(11)))))
+    plan = comp.on_torso([[1.0, 0.0], [2.0, 0.0]], now=0.2, stamp_us=200_000)
+    assert len(plan) == 2  # a plan is followed as sent
 
 
 def test_mirror_y_and_workspace_clamp() -> None:
     mount = MountConfig(mirror_y=True)
     comp = TorsoCompensation(mount, 100.0)
     (small,) = comp.targets([[5.0, 0.0]])
-    assert small[0] == pytest.approx(-540.0 * math.sin(math.radians(5.0)))
+    (unmirrored,) = TorsoCompensation(MountConfig(), 100.0).targets([[5.0, 0.0]])
+    assert small[0] == pytest.approx(-unmirrored[0]) and unmirrored[0] > 40.0
     (big,) = comp.targets([[25.0, 25.0]])
     assert np.hypot(*big) == pytest.approx(100.0) and comp.clamped == 1

@@ -28,18 +28,21 @@ def _models_path(args: argparse.Namespace) -> Path:
     return models_dir(cfg.resolve(cfg.ppc.models_dir) if cfg.ppc.models_dir else None)
 
 
-def _speeds(text: str) -> tuple[float, ...]:
+def _speeds(text: str, flag: str = "--speeds", unit: str = "mm/s") -> tuple[float, ...]:
     try:
         speeds = tuple(float(s) for s in text.split(","))
     except ValueError as exc:
-        raise UsageError(f"--speeds wants numbers like 60,75,85, got {text!r}") from exc
+        raise UsageError(f"{flag} wants numbers like 60,75,85, got {text!r}") from exc
     if not speeds or min(speeds) <= 0:
-        raise UsageError("--speeds must be positive mm/s")
+        raise UsageError(f"{flag} must be positive {unit}")
     return speeds
 
 
 def _eval(args: argparse.Namespace) -> int:
     from tailctl.evaluation import evaluate, report
+
+    if args.coordinated and not args.sim:
+        raise UsageError("--coordinated runs on the twin: add --sim")
 
     directory = _models_path(args)
     models = load_models(directory)
@@ -49,6 +52,12 @@ def _eval(args: argparse.Namespace) -> int:
     for name, reason in models.errors.items():
         print(f"tailctl eval: skipping what needs {name}: {reason}", file=sys.stderr)
     cfg = with_backend(config_from_args(args), "mock") if args.sim else None
+    if args.coordinated:
+        from tailctl.evaluation.coordinated import main
+
+        assert cfg is not None
+        rates = _speeds(args.rates, "--rates", "°/s")
+        return main(cfg, models, rates, args.cycles, Path(args.out), args.json)
 
     def progress(run: evaluate.Run) -> None:
         row = run.row()
@@ -197,6 +206,13 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     ev.add_argument(
         "--loops", type=int, default=3, help="loops per shape; the first is a warm-up (default 3)"
     )
+    ev.add_argument(
+        "--coordinated",
+        action="store_true",
+        help="paper §V instead: the tail on the quadruped's twisting torso (needs --sim)",
+    )
+    ev.add_argument("--rates", default="2.6,10.4,20.8", help="--coordinated torso rates, °/s")
+    ev.add_argument("--cycles", type=int, default=3, help="--coordinated torso cycles")
     ev.set_defaults(func=_eval)
     needs_extra(ev, "sim")  # the report's plots, and the twin for --sim
 

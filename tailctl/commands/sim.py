@@ -132,12 +132,16 @@ def _hysteresis(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
+    from tailctl.sim.base import MovingBase, sway
     from tailctl.sim.experiments import bench
 
     cfg = config_from_args(args)
     _positive("--seconds", args.seconds)
-    r = bench(cfg, args.seconds, _params(args), args.seed)
+    # The coordinated evaluation's fastest torso: ±13° in yaw and pitch at 20.8 °/s.
+    base = MovingBase(cfg.mount, sway("both", 13.0, 20.8, 1_000)) if args.moving_base else None
+    r = bench(cfg, args.seconds, _params(args), args.seed, base)
     figures = {
+        "moving_base": args.moving_base,
         "realtime_factor": round(r.realtime_factor, 1),
         "loop_realtime_factor": round(r.loop_realtime_factor, 1),
         "steps_per_s": round(r.steps_per_s),
@@ -193,4 +197,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 
     b = verbs.add_parser("bench", parents=[twin], help="lock-step real-time factor")
     b.add_argument("--seconds", type=float, default=20.0, help="simulated seconds")
+    b.add_argument(
+        "--moving-base", action="store_true", help="on a torso twisting ±13° at 20.8 °/s"
+    )
     b.set_defaults(func=_bench)

@@ -123,12 +123,19 @@ def route(inputs: Inputs, torso: TorsoCompensation, msg: Message, now: float) ->
     if msg.kind is Kind.PRESSURE:
         inputs.put_pressure(np.asarray(body), now, msg.seq, msg.stamp_us)
     elif msg.kind is Kind.TARGET:
-        inputs.put_targets(np.asarray(body), now, msg.seq, msg.stamp_us)
-    elif msg.kind is Kind.TORSO:
+        if inputs.put_targets(np.asarray(body), now, msg.seq, msg.stamp_us):
+            torso.on_base()
+    elif msg.kind in (Kind.TORSO, Kind.TARGET_WORLD):
         if inputs.ppc_unavailable is not None:
             inputs.refused["no-ppc"] += 1
         else:
-            inputs.put_targets(torso.targets(np.asarray(body)), now, msg.seq, msg.stamp_us)
+            rows = np.asarray(body)
+            composed = (
+                torso.on_torso(rows, now, msg.stamp_us)
+                if msg.kind is Kind.TORSO
+                else torso.on_world(rows, now)
+            )
+            inputs.put_targets(composed, now, msg.seq, msg.stamp_us)
     elif msg.kind is Kind.COMMAND:
         inputs.put_command(body, now)  # type: ignore[arg-type]
     elif msg.kind is Kind.MOCAP:

@@ -54,7 +54,9 @@ class Runtime:
             self.daemon.inputs.ppc_unavailable = ppc_unavailable
         self.recorder = recorder
         self.notifier = notifier or Notifier()
-        self.torso = TorsoCompensation(cfg.mount, cfg.net.workspace_radius_mm)
+        self.torso = TorsoCompensation(
+            cfg.mount, cfg.net.workspace_radius_mm, 1.0 / cfg.control.rate_hz
+        )
         self.server = NetServer(cfg, on_message=self._on_message, status=self.status)
         self.publisher: TelemetryPublisher | None = None
         self.loop_thread = DeadlineLoop(

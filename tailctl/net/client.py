@@ -94,6 +94,10 @@ class TailClient:
         """TORSO (yaw, pitch) degrees, one row per tick."""
         return self._samples(Kind.TORSO, angles)
 
+    def targets_world(self, points: Rows) -> int:
+        """A TARGET_WORLD chunk of (y, z) mm in the world frame, composed with TORSO."""
+        return self._samples(Kind.TARGET_WORLD, points)
+
     def mocap(self, points: Rows) -> int:
         return self._samples(Kind.MOCAP, points)
 

@@ -52,6 +52,7 @@ class Kind(IntEnum):
     COMMAND = 3  # count = 1, u32 `Command`
     MOCAP = 4  # count × (y f32, z f32) mm, measured end-point
     PRESSURE = 5  # count × 10 f32 kPa abs set-points, bypassing PPC
+    TARGET_WORLD = 6  # count × (y f32, z f32) mm, world frame: composed with TORSO
     TELEMETRY = 16  # count = 1, `TELEMETRY` record, daemon → subscribers
     STATUS = 17  # count = 0: ask for counters
     STATUS_REPLY = 18  # count = n bytes of UTF-8 JSON
@@ -86,7 +87,13 @@ REASONS = (
 )
 
 # Floats per sample for the array kinds.
-_WIDTH = {Kind.TARGET: 2, Kind.TORSO: 2, Kind.MOCAP: 2, Kind.PRESSURE: N_CHANNELS}
+_WIDTH = {
+    Kind.TARGET: 2,
+    Kind.TORSO: 2,
+    Kind.MOCAP: 2,
+    Kind.PRESSURE: N_CHANNELS,
+    Kind.TARGET_WORLD: 2,
+}
 _F32 = np.dtype("<f4")
 
 #: TELEMETRY payload (144 bytes, one record, count = 1):

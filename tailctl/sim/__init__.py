@@ -25,6 +25,9 @@ Public API (others code against these names)::
 
     TailTwin(cfg, buses: MockBuses, params=TwinParams(), seed=0) attaches to any MockBuses.
 
+    rig = SimRig(cfg, base=MovingBase(cfg.mount, sway("yaw", 13.0, 2.6, 3)))  # on a torso
+    rig.twin.tip_world_mm; rig.twin.on_mocap(cb, frame="world")   # Q in the world frame
+
 `TwinParams` documents every physical default; `randomised(params, rng, Randomisation())`
 draws a sibling tail for domain randomisation (conductance, volume, stiffness, hysteresis,
 dead time, supply pressure). Faults for HIL tests: ``plumbing`` (valve pair/sensor k piped to
@@ -38,6 +41,7 @@ from typing import Any
 
 # Loaded on first use, so `import tailctl.sim.params` needs neither mujoco nor numba.
 _EXPORTS = {
+    "MovingBase": "tailctl.sim.base",
     "Randomisation": "tailctl.sim.params",
     "SimRig": "tailctl.sim.rig",
     "TailTwin": "tailctl.sim.twin",

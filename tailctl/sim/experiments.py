@@ -19,6 +19,7 @@ from tailctl.control.metrics import hysteresis_rate, rise_time
 from tailctl.control.valves import ValveController
 from tailctl.hal.valves import ValveState
 from tailctl.sim.analysis import enclosing_circle, peak_speed
+from tailctl.sim.base import MovingBase
 from tailctl.sim.params import CHAMBERS_PER_SEGMENT, N_CHANNELS, TwinParams
 from tailctl.sim.rig import SimRig
 
@@ -292,10 +293,17 @@ class BenchResult:
     steps_per_s: float
 
 
-def bench(cfg: Config, seconds: float = 20.0, params: TwinParams | None = None, seed: int = 0):
-    """Lock-step speed with all 20 valves switching: twin alone and with the drivers' tick."""
+def bench(
+    cfg: Config,
+    seconds: float = 20.0,
+    params: TwinParams | None = None,
+    seed: int = 0,
+    base: MovingBase | None = None,
+):
+    """Lock-step speed with all 20 valves switching: twin alone and with the drivers' tick
+    (on ``base``, a moving torso, when given)."""
     rng = np.random.default_rng(seed)
-    with SimRig(cfg, params, seed) as rig:
+    with SimRig(cfg, params, seed, base=base) as rig:
         twin, hw = rig.twin, rig.hardware
         twin.step(TICK_S)  # compile and warm up outside the timing
         twin_wall = 0.0

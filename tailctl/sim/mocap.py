@@ -3,6 +3,8 @@
 A camera system samples the tip at its frame rate, adds marker noise and hands each frame to
 its listeners a latency later, stamped with the capture time (as a mocap SDK does). The
 stream is driven by the twin's clock, so in lock-step runs it is as deterministic as the rest.
+On a moving base (`tailctl.sim.base`) each frame has the tip in the tail-base frame (a camera
+on the robot) and in the world frame (a lab's camera), with the same marker noise.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ class MocapFrame:
     t: float  # capture time, twin seconds
     y_mm: float
     z_mm: float
+    world: tuple[float, float] | None = None  # (y, z) mm in the world frame (moving base)
 
 
 class MocapStream:
@@ -40,6 +43,7 @@ class MocapStream:
         self.captured = 0
         self.pending: deque[MocapFrame] = deque()
         self.listeners: list[MocapCallback] = []
+        self.world_listeners: list[MocapCallback] = []
 
     def next_event(self) -> float:
         """Twin time of the next capture or delivery."""
@@ -48,17 +52,27 @@ class MocapStream:
             return min(capture, self.pending[0].t + self.latency_s)
         return capture
 
-    def advance(self, now: float, tip_yz_mm: np.ndarray) -> None:
+    def advance(
+        self, now: float, tip_yz_mm: np.ndarray, world_yz_mm: np.ndarray | None = None
+    ) -> None:
         """Capture if a frame is due at ``now``, then deliver every frame whose latency is over."""
         if now + 1e-9 >= self.captured * self.period:
             noise = self.rng.normal(0.0, self.noise_mm, 2) if self.noise_mm else np.zeros(2)
             y, z = tip_yz_mm + noise
-            self.pending.append(MocapFrame(self.captured * self.period, float(y), float(z)))
+            world = None
+            if world_yz_mm is not None:
+                wy, wz = world_yz_mm + noise
+                world = (float(wy), float(wz))
+            t = self.captured * self.period
+            self.pending.append(MocapFrame(t, float(y), float(z), world))
             self.captured += 1
         while self.pending and now + 1e-9 >= self.pending[0].t + self.latency_s:
             frame = self.pending.popleft()
             for listener in self.listeners:
                 listener(frame.t, frame.y_mm, frame.z_mm)
+            if frame.world is not None:
+                for listener in self.world_listeners:
+                    listener(frame.t, *frame.world)
 
     def state(self) -> tuple[int, tuple[MocapFrame, ...], dict]:
         return self.captured, tuple(self.pending), self.rng.bit_generator.state

@@ -9,6 +9,7 @@ from __future__ import annotations
 from tailctl.config import Config, with_backend
 from tailctl.hal.closing import Closing
 from tailctl.hal.rig import Hardware, MockBuses, mock_buses, open_hardware
+from tailctl.sim.base import MovingBase
 from tailctl.sim.params import TwinParams
 from tailctl.sim.twin import TailTwin
 
@@ -16,10 +17,16 @@ from tailctl.sim.twin import TailTwin
 class SimRig(Closing):
     """``mock_buses(cfg)`` + `TailTwin` + ``open_hardware(cfg, mock=buses)`` (valves off)."""
 
-    def __init__(self, cfg: Config, params: TwinParams | None = None, seed: int = 0) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        params: TwinParams | None = None,
+        seed: int = 0,
+        base: MovingBase | None = None,
+    ) -> None:
         self.cfg = with_backend(cfg, "mock")
         self.buses: MockBuses = mock_buses(self.cfg, seed=seed)
-        self.twin = TailTwin(self.cfg, self.buses, params=params, seed=seed)
+        self.twin = TailTwin(self.cfg, self.buses, params=params, seed=seed, base=base)
         self.hardware: Hardware = open_hardware(self.cfg, mock=self.buses)
 
     def close(self) -> None:

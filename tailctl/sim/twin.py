@@ -4,7 +4,8 @@ Each physics step reads nothing from the buses: valve commands are taken from th
 pin levels at the start of every `step()` call (a valve write lands between calls in
 lock-step mode, and between short chunks under the wall-clock runner), and the sensor
 volts are written to the mock ADCs at the end of it. The drivers above the buses cannot
-tell the twin from a tail.
+tell the twin from a tail. On a `MovingBase` the torso turns gravity in the tail-base frame
+and carries the tip to the world frame (`tip_world_mm`, world-frame mocap).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 from tailctl.config import Config
 from tailctl.hal.rig import MockBuses
 from tailctl.hal.valves import valve_openings
+from tailctl.sim.base import MovingBase
 from tailctl.sim.mocap import MocapCallback, MocapStream
 from tailctl.sim.model import TailMechanics
 from tailctl.sim.params import N_CHANNELS, TwinParams
@@ -53,8 +55,10 @@ class TailTwin:
         buses: MockBuses,
         params: TwinParams | None = None,
         seed: int = 0,
+        base: MovingBase | None = None,
     ) -> None:
         self.cfg = cfg
+        self.base = base
         self.buses = buses
         self.params = params or TwinParams()
         self.mech = TailMechanics.build(self.params)
@@ -71,6 +75,7 @@ class TailTwin:
         self.mocap = MocapStream(p.mocap_rate_hz, p.mocap_noise_mm, p.mocap_latency_s, rng)
         self._inflate_chip = buses.expanders[cfg.valves.inflate_address]
         self._deflate_chip = buses.expanders[cfg.valves.deflate_address]
+        self._tilt()
         self._publish_sensors()
 
     # ------------------------------------------------------------------ what others read
@@ -101,9 +106,24 @@ class TailTwin:
         """Hinge angles (rad): joint i about Y at 2i, about Z at 2i + 1."""
         return self.mech.data.qpos.copy()
 
-    def on_mocap(self, callback: MocapCallback) -> None:
-        """Call ``callback(t_capture, y_mm, z_mm)`` for every mocap frame as it is delivered."""
-        self.mocap.listeners.append(callback)
+    @property
+    def tip_world_mm(self) -> np.ndarray:
+        """True tip Q (y, z) in mm, world frame (the tail-base frame without a moving base)."""
+        if self.base is None:
+            return self.tip_mm
+        return self.base.world_mm(self.time, self.mech.tip_m() * 1e3)[1:]
+
+    def on_mocap(self, callback: MocapCallback, frame: str = "base") -> None:
+        """Call ``callback(t_capture, y_mm, z_mm)`` for every mocap frame as it is delivered,
+        in the tail-base frame or (on a moving base) in the world frame."""
+        if frame not in ("base", "world") or (frame == "world" and self.base is None):
+            raise ValueError(f"mocap frame {frame!r}: base, or world on a moving base")
+        (self.mocap.listeners if frame == "base" else self.mocap.world_listeners).append(callback)
+
+    def _tilt(self) -> None:
+        """Gravity in the tail-base frame for the torso's pose now."""
+        if self.base is not None:
+            self.mech.model.opt.gravity[:] = self.base.gravity(self.time)
 
     # ------------------------------------------------------------------ stepping
 
@@ -128,7 +148,9 @@ class TailTwin:
         tip = self.mech.tip_site
         args = (self._x, self._command, self._scalars, self._elements, self._leak)
         plumbing, coef, dt = self._plumbing, self.mech.coef, self.dt
+        base = self.base
         while self._steps < end:
+            self._tilt()
             due = math.ceil(self.mocap.next_event() / dt - 1e-6)
             burst = max(1, min(end, due) - self._steps)
             for _ in range(burst):
@@ -137,7 +159,9 @@ class TailTwin:
             self._steps += burst
             if self._steps >= due:
                 mujoco.mj_kinematics(model, data)
-                self.mocap.advance(self.time, site_xpos[tip, 1:] * 1e3)
+                q = site_xpos[tip] * 1e3
+                world = None if base is None else base.world_mm(self.time, q)[1:]
+                self.mocap.advance(self.time, q[1:], world)
         self._publish_sensors()
 
     def _publish_sensors(self) -> None:
@@ -162,8 +186,9 @@ class TailTwin:
     def restore(self, s: TwinState) -> None:
         model, data = self.mech.model, self.mech.data
         mujoco.mj_setState(model, data, s.physics, _STATE_SIG)
-        mujoco.mj_forward(model, data)
         self._steps = s.steps
+        self._tilt()
+        mujoco.mj_forward(model, data)
         self._requested = s.requested_s
         self._x[:] = s.pneumatic
         self._command[:] = s.command
