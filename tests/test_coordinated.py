@@ -3,6 +3,8 @@ daemon's gate and router, the coordinated-motion figures, and staleness of a TOR
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 
 import numpy as np
@@ -19,7 +21,7 @@ from tailctl.net.gate import Gate
 from tailctl.ppc.models import models_dir
 from tailctl.ppc.pipeline import load_models
 from tailctl.sim import SimRig
-from tailctl.sim.base import MovingBase, still, sway
+from tailctl.sim.base import MovingBase, Sway, still
 
 CFG = with_backend(Config(), "mock")
 
@@ -52,6 +54,16 @@ def test_gravity_turns_into_the_tail_base_frame_and_pitch_changes_the_sag() -> N
         assert sag[pitch] == pytest.approx(sag[0.0] * math.cos(math.radians(15.0)), rel=0.05)
 
 
+def test_gravity_is_the_world_vertical_turned_by_the_torso() -> None:
+    for mirror in (False, True):
+        mount = dataclasses.replace(CFG.mount, mirror_y=mirror)
+        base = MovingBase(mount, still(23.0, -11.0))
+        flip = np.array([1.0, -1.0 if mirror else 1.0, 1.0])
+        r = rotation(np.array([23.0]), np.array([-11.0]))[0]  # the daemon's R1
+        assert np.allclose(base.rotation(0.0), r)
+        assert np.allclose(base.gravity(0.0), flip * (r.T @ [0, 0, -9.81]))
+
+
 def test_the_inactive_tail_follows_the_papers_rigid_model_in_the_world_frame() -> None:
     """Q = R1·(t1 + t2) − t1 (paper §V.A) up to the sag, and mocap reports both frames."""
     yaw, pitch = 10.0, -6.0
@@ -72,7 +84,7 @@ def test_the_inactive_tail_follows_the_papers_rigid_model_in_the_world_frame() -
 
 
 def test_the_moving_base_twin_is_deterministic_in_lock_step() -> None:
-    motion = sway("both", 13.0, 20.8, 1)
+    motion = Sway("both", 13.0, 20.8, 1)
     tips = []
     for _ in range(2):
         with SimRig(CFG, seed=3, base=MovingBase(CFG.mount, motion)) as rig:
@@ -83,14 +95,37 @@ def test_the_moving_base_twin_is_deterministic_in_lock_step() -> None:
     assert np.array_equal(tips[0], tips[1])
 
 
+def test_a_saved_moving_base_run_continues_bit_for_bit() -> None:
+    with SimRig(CFG, seed=1, base=MovingBase(CFG.mount, Sway("both", 13.0, 20.8, 1))) as rig:
+        rig.hardware.valves.write([ValveState.INFLATE] * 3 + [ValveState.HOLD] * 7)
+        for _ in range(3):
+            rig.twin.step(0.0045)  # off the tilt period, so the restore must know its phase
+        saved = rig.twin.state()
+        for _ in range(40):
+            rig.twin.step(0.02)
+        first = rig.twin.tip_world_mm.copy()
+        rig.twin.restore(saved)
+        for _ in range(40):
+            rig.twin.step(0.02)
+        assert np.array_equal(rig.twin.tip_world_mm, first)
+
+
 def test_sway_follows_the_papers_rate_and_rests_outside_its_cycles() -> None:
-    pose = sway("yaw", 13.0, 2.6, 3, start_s=1.0)
+    pose = Sway("yaw", 13.0, 2.6, 3, start_s=1.0)
+    assert pose.cycles_s == (1.0, 61.0) and pose.end_s == 61.0
     assert pose(0.5) == (0.0, 0.0) and pose(61.5) == (0.0, 0.0)
     assert pose(1.0 + 5.0) == pytest.approx((13.0, 0.0))  # a quarter of the 20 s period
     t = np.linspace(1.0, 61.0, 60_001)
     yaw = np.array([pose(x)[0] for x in t])
     assert np.mean(np.abs(np.diff(yaw))) / (t[1] - t[0]) == pytest.approx(2.6, rel=1e-3)
-    assert sway("both", 13.0, 2.6, 1)(5.0) == pytest.approx((13.0, 13.0))
+    # Both: a circle of the two angles, entered and left by a ramp of the pitch.
+    both = Sway("both", 13.0, 2.6, 1)
+    assert both.cycles_s == (5.0, 25.0) and both.end_s == 30.0
+    t = np.linspace(0.0, 30.0, 30_001)
+    angles = np.array([both(x) for x in t])
+    assert np.abs(np.diff(angles, axis=0)).max() < 0.01  # never a jump
+    circle = angles[(t >= 5.0) & (t <= 25.0)]
+    assert np.allclose(np.hypot(*circle.T), 13.0)
 
 
 # ------------------------------------------------------------ datagrams and their frames
@@ -133,7 +168,7 @@ def test_torso_stream_keeps_q_near_q0_on_the_moving_base(shipped) -> None:  # ty
     The inactive tail's Q swings ±104 mm; the bound is the acceptance figure, 3 % of that
     range (6.2 mm RMSE), and no point further than 10 % of it (the paper's RMSE is 9.3 %).
     """
-    pose = sway("yaw", 13.0, 2.6, 1, start_s=co.SETTLE_S)
+    pose = Sway("yaw", 13.0, 2.6, 1, start_s=co.SETTLE_S)
     seconds = co.SETTLE_S + 20.0
     trace = co.drive(CFG, pose, seconds, co.torso_stream(pose), shipped, "estimate")
     t, q = trace.array("t"), trace.array("world")
@@ -153,7 +188,7 @@ def test_a_torso_stream_that_stops_gives_hold_then_safe(shipped) -> None:  # typ
     from tailctl.daemon import Daemon, LockStep
     from tailctl.evaluation.evaluate import _pipeline
 
-    pose = sway("pitch", 13.0, 10.4, 1)
+    pose = Sway("pitch", 13.0, 10.4, 1)
     with SimRig(CFG, base=MovingBase(CFG.mount, pose)) as rig:
         daemon = Daemon(rig.cfg, rig.hardware, pipeline=_pipeline(shipped, "ppc-ahead", "ik", CFG))
         steps = LockStep(daemon, rig.twin.step)
@@ -197,3 +232,21 @@ def test_coordinated_row_figures() -> None:
     assert row["virtual_range_y_mm"] == 100.0 and row["virtual_range_z_mm"] == 0.2
     assert row["rmse_y_pct"] == pytest.approx(100 * math.sqrt(3.0) / 100.0, abs=1e-3)
     assert row["rmse_z_pct"] is None  # yaw does not drive Z
+
+
+def test_report_files_and_the_cli_needs_the_twin(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    from tailctl.cli import main
+
+    t = np.arange(50) * 0.02
+    inactive = np.column_stack((100 * np.sin(t), np.zeros(50)))
+    runs = [
+        co.Coordinated("yaw", 2.6, fb, t, inactive * k, inactive, t > 0.1)
+        for fb, k in (("off", 0.1), ("mocap", 0.01))
+    ]
+    rows = [r.row() for r in runs]
+    written = co.write(rows, runs, tmp_path)
+    assert [p.name for p in written] == ["coordinated.json", "coordinated_yaw_2.6.png"]
+    assert json.loads(written[0].read_text())["rows"] == rows
+    assert written[1].stat().st_size > 10_000
+    assert main(["eval", "--coordinated"]) == 2
+    assert "--sim" in capsys.readouterr().err

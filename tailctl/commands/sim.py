@@ -132,13 +132,13 @@ def _hysteresis(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from tailctl.sim.base import MovingBase, sway
+    from tailctl.sim.base import MovingBase, Sway
     from tailctl.sim.experiments import bench
 
     cfg = config_from_args(args)
     _positive("--seconds", args.seconds)
     # The coordinated evaluation's fastest torso: ±13° in yaw and pitch at 20.8 °/s.
-    base = MovingBase(cfg.mount, sway("both", 13.0, 20.8, 1_000)) if args.moving_base else None
+    base = MovingBase(cfg.mount, Sway("both", 13.0, 20.8, 1_000)) if args.moving_base else None
     r = bench(cfg, args.seconds, _params(args), args.seed, base)
     figures = {
         "moving_base": args.moving_base,

@@ -37,7 +37,7 @@ from tailctl.evaluation import scoring
 from tailctl.evaluation.evaluate import Case, _pipeline, plan
 from tailctl.net.protocol import Command, Kind, encode_command, encode_samples
 from tailctl.ppc.pipeline import Models
-from tailctl.sim.base import MOTIONS, MovingBase, TorsoMotion, still, sway
+from tailctl.sim.base import MOTIONS, MovingBase, Sway, TorsoMotion, still
 
 if TYPE_CHECKING:
     from tailctl.daemon import Daemon
@@ -71,9 +71,10 @@ class Robot:
     def _deliver(self, data_of: Callable[[int, int], bytes], now: float, source: tuple) -> None:
         seq = self._seq[source] = self._seq.get(source, 0) + 1
         msg = self._gate.check(data_of(seq, round(now * 1e6)), source, now)
-        if msg is None:
+        if msg is not None:
+            self._route(self._inputs, self._torso, msg, now)
+        elif source != CAMERA:  # a camera frame off the workspace is the gate's to drop
             raise RuntimeError(f"the gate dropped a datagram: {self._gate.counters()['dropped']}")
-        self._route(self._inputs, self._torso, msg, now)
 
     def send(self, kind: Kind, rows: np.ndarray, now: float, source: tuple = ROBOT) -> None:
         self._deliver(lambda seq, us: encode_samples(kind, rows, seq, us), now, source)
@@ -224,12 +225,12 @@ def coordinated(
     seed: int = 0,
 ) -> list[Coordinated]:
     """One torso motion: the inactive tail once, then the daemon with each feedback."""
-    pose = sway(motion, AMPLITUDE_DEG, rate_deg_s, cycles, start_s=SETTLE_S)
-    moving_s = cycles * 4.0 * AMPLITUDE_DEG / rate_deg_s
-    seconds = SETTLE_S + moving_s
+    pose = Sway(motion, AMPLITUDE_DEG, rate_deg_s, cycles, start_s=SETTLE_S)
+    seconds = pose.end_s
     inactive = drive(cfg, pose, seconds, _idle, seed=seed)
     t = inactive.array("t")
-    scored = t >= SETTLE_S
+    begin, end = pose.cycles_s
+    scored = (t >= begin) & (t <= end)
     runs = []
     for fb in feedbacks:
         trace = drive(cfg, pose, seconds, torso_stream(pose), models, fb, seed)

@@ -25,7 +25,7 @@ Public API (others code against these names)::
 
     TailTwin(cfg, buses: MockBuses, params=TwinParams(), seed=0) attaches to any MockBuses.
 
-    rig = SimRig(cfg, base=MovingBase(cfg.mount, sway("yaw", 13.0, 2.6, 3)))  # on a torso
+    rig = SimRig(cfg, base=MovingBase(cfg.mount, Sway("yaw", 13.0, 2.6, 3)))  # on a torso
     rig.twin.tip_world_mm; rig.twin.on_mocap(cb, frame="world")   # Q in the world frame
 
 `TwinParams` documents every physical default; `randomised(params, rng, Randomisation())`

@@ -53,15 +53,19 @@ class MocapStream:
         return capture
 
     def advance(
-        self, now: float, tip_yz_mm: np.ndarray, world_yz_mm: np.ndarray | None = None
+        self,
+        now: float,
+        tip_yz_mm: np.ndarray,
+        world_yz_mm: Callable[[], np.ndarray] | None = None,
     ) -> None:
-        """Capture if a frame is due at ``now``, then deliver every frame whose latency is over."""
+        """Capture if a frame is due at ``now``, then deliver every frame whose latency is over.
+        ``world_yz_mm`` gives the world-frame tip, asked only when a frame is captured."""
         if now + 1e-9 >= self.captured * self.period:
             noise = self.rng.normal(0.0, self.noise_mm, 2) if self.noise_mm else np.zeros(2)
             y, z = tip_yz_mm + noise
             world = None
             if world_yz_mm is not None:
-                wy, wz = world_yz_mm + noise
+                wy, wz = world_yz_mm() + noise
                 world = (float(wy), float(wz))
             t = self.captured * self.period
             self.pending.append(MocapFrame(t, float(y), float(z), world))

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import partial
 
 import mujoco
 import numpy as np
@@ -19,7 +20,7 @@ import numpy as np
 from tailctl.config import Config
 from tailctl.hal.rig import MockBuses
 from tailctl.hal.valves import valve_openings
-from tailctl.sim.base import MovingBase
+from tailctl.sim.base import TILT_PERIOD_S, MovingBase
 from tailctl.sim.mocap import MocapCallback, MocapStream
 from tailctl.sim.model import TailMechanics
 from tailctl.sim.params import N_CHANNELS, TwinParams
@@ -44,6 +45,7 @@ class TwinState:
     command: np.ndarray
     mocap: tuple
     adc_rng: tuple[dict, ...]
+    tilted_at: float = -math.inf  # when gravity was last turned (moving base)
 
 
 class TailTwin:
@@ -59,6 +61,7 @@ class TailTwin:
     ) -> None:
         self.cfg = cfg
         self.base = base
+        self._tilted_at = -math.inf
         self.buses = buses
         self.params = params or TwinParams()
         self.mech = TailMechanics.build(self.params)
@@ -120,10 +123,15 @@ class TailTwin:
             raise ValueError(f"mocap frame {frame!r}: base, or world on a moving base")
         (self.mocap.listeners if frame == "base" else self.mocap.world_listeners).append(callback)
 
+    def _world_yz(self, tip_mm: np.ndarray) -> np.ndarray:
+        assert self.base is not None
+        return self.base.world_mm(self.time, tip_mm)[1:]
+
     def _tilt(self) -> None:
-        """Gravity in the tail-base frame for the torso's pose now."""
-        if self.base is not None:
+        """Gravity in the tail-base frame for the torso's pose now (every `TILT_PERIOD_S`)."""
+        if self.base is not None and not self.time - self._tilted_at < TILT_PERIOD_S:
             self.mech.model.opt.gravity[:] = self.base.gravity(self.time)
+            self._tilted_at = self.time
 
     # ------------------------------------------------------------------ stepping
 
@@ -149,7 +157,7 @@ class TailTwin:
         args = (self._x, self._command, self._scalars, self._elements, self._leak)
         plumbing, coef, dt = self._plumbing, self.mech.coef, self.dt
         base = self.base
-        while self._steps < end:
+        while self._steps < end:  # bursts up to the next mocap event
             self._tilt()
             due = math.ceil(self.mocap.next_event() / dt - 1e-6)
             burst = max(1, min(end, due) - self._steps)
@@ -160,7 +168,7 @@ class TailTwin:
             if self._steps >= due:
                 mujoco.mj_kinematics(model, data)
                 q = site_xpos[tip] * 1e3
-                world = None if base is None else base.world_mm(self.time, q)[1:]
+                world = None if base is None else partial(self._world_yz, q)
                 self.mocap.advance(self.time, q[1:], world)
         self._publish_sensors()
 
@@ -181,13 +189,16 @@ class TailTwin:
             command=self._command.copy(),
             mocap=self.mocap.state(),
             adc_rng=tuple(adc.rng.bit_generator.state for adc in self.buses.adcs),
+            tilted_at=self._tilted_at,
         )
 
     def restore(self, s: TwinState) -> None:
         model, data = self.mech.model, self.mech.data
         mujoco.mj_setState(model, data, s.physics, _STATE_SIG)
         self._steps = s.steps
-        self._tilt()
+        self._tilted_at = s.tilted_at
+        if self.base is not None and math.isfinite(s.tilted_at):
+            model.opt.gravity[:] = self.base.gravity(s.tilted_at)
         mujoco.mj_forward(model, data)
         self._requested = s.requested_s
         self._x[:] = s.pneumatic
