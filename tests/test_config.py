@@ -76,6 +76,8 @@ def _with(path: list[str | int], value: object) -> dict:
             {"limits": {"min_kpa": 150, "max_kpa": 120}},
             "limits: min_kpa 150 must be below max_kpa 120",
         ),
+        ({"mount": {"predict_ms": -5}}, "mount.predict_ms: ms -5 out of range 0..1000"),
+        ({"mount": {"rate_window_ms": 5}}, "mount.rate_window_ms: ms 5 out of range 20..2000"),
     ],
 )
 def test_errors_name_the_key_path(data: dict, message: str) -> None:

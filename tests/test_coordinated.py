@@ -250,3 +250,12 @@ def test_report_files_and_the_cli_needs_the_twin(tmp_path, capsys) -> None:  # t
     assert written[1].stat().st_size > 10_000
     assert main(["eval", "--coordinated"]) == 2
     assert "--sim" in capsys.readouterr().err
+
+
+def test_sim_bench_runs_on_the_moving_base(capsys) -> None:  # type: ignore[no-untyped-def]
+    from tailctl.cli import main
+
+    assert main(["sim", "bench", "--moving-base", "--json", "--seconds", "0.4"]) == 0
+    figures = json.loads(capsys.readouterr().out)
+    assert figures["moving_base"] is True and figures["sim_s"] == pytest.approx(0.4)
+    assert figures["realtime_factor"] > 0 and figures["cpu_realtime_factor"] > 0

@@ -144,6 +144,7 @@ def _bench(args: argparse.Namespace) -> int:
         "moving_base": args.moving_base,
         "realtime_factor": round(r.realtime_factor, 1),
         "loop_realtime_factor": round(r.loop_realtime_factor, 1),
+        "cpu_realtime_factor": round(r.cpu_realtime_factor, 1),
         "steps_per_s": round(r.steps_per_s),
         "sim_s": round(r.sim_s, 3),
         "twin_wall_s": round(r.twin_wall_s, 4),
@@ -155,6 +156,7 @@ def _bench(args: argparse.Namespace) -> int:
             f"lock-step: {r.sim_s:.1f} s simulated in {r.twin_wall_s:.3f} s of twin time: "
             f"{r.realtime_factor:.1f}× real time ({r.steps_per_s:.0f} steps/s)",
             f"with the drivers' 50 Hz read/write tick: {r.loop_realtime_factor:.1f}× real time",
+            f"in this process's CPU time: {r.cpu_realtime_factor:.1f}× real time",
         ],
     )
     return EXIT_OK

@@ -291,6 +291,9 @@ class BenchResult:
     realtime_factor: float
     loop_realtime_factor: float
     steps_per_s: float
+    # Twin steps in this process's CPU time: on a shared machine the wall clock also counts
+    # the time other processes had the core.
+    cpu_realtime_factor: float
 
 
 def bench(
@@ -306,14 +309,15 @@ def bench(
     with SimRig(cfg, params, seed, base=base) as rig:
         twin, hw = rig.twin, rig.hardware
         twin.step(TICK_S)  # compile and warm up outside the timing
-        twin_wall = 0.0
+        twin_wall = twin_cpu = 0.0
         start = time.perf_counter()
         for _ in range(round(seconds / TICK_S)):
             hw.read()
             hw.valves.write([ValveState(int(s)) for s in rng.integers(0, 3, N_CHANNELS)])
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             twin.step(TICK_S)
             twin_wall += time.perf_counter() - t
+            twin_cpu += time.process_time() - c
         loop_wall = time.perf_counter() - start
         sim_s = twin.time - TICK_S
         steps = sim_s / twin.dt
@@ -324,4 +328,5 @@ def bench(
         realtime_factor=sim_s / twin_wall,
         loop_realtime_factor=sim_s / loop_wall,
         steps_per_s=steps / twin_wall,
+        cpu_realtime_factor=sim_s / twin_cpu,
     )
