@@ -13,7 +13,7 @@ frame (X forward, Y left, Z up)::
 ``o1`` cancels (the robot stands; only its torso twists). The paper sends the lateral and
 vertical parts of ``q1`` as the tail's target; that is first order only, because the target
 is in the tail-base frame, which turns with the torso, and a bent tail is shorter along its
-axis. At 13° of yaw with the default mount the two effects leave Q ≈ 6 mm off q0, so the
+axis. At 13° of yaw with the default mount the two effects leave Q ≈ 5 mm off q0, so the
 target is solved exactly instead: the tail-base point ``p`` whose world position is the aim,
 ``R1 · (t1 + p) − t1 = w`` in (y, z), with ``p``'s axial part from a constant-curvature arc
 of the tail's length (a few fixed-point steps from the paper's ``q1``).
