@@ -53,12 +53,17 @@ class Chunk:
     at: float
     seq: int = 0
     stamp_us: int = 0
+    # Rows the sender planned; the rest is the daemon's own extrapolation (a TORSO pose
+    # predicted ahead for the look-ahead), which must not keep the tail going on its own.
+    planned: int = 1
 
 
-def _chunk(rows: np.ndarray, width: int, at: float, seq: int, stamp_us: int) -> Chunk:
+def _chunk(
+    rows: np.ndarray, width: int, at: float, seq: int, stamp_us: int, planned: int | None = None
+) -> Chunk:
     values = np.array(rows, dtype=float).reshape(-1, width)
     values.setflags(write=False)
-    return Chunk(values, at, seq, stamp_us)
+    return Chunk(values, at, seq, stamp_us, len(values) if planned is None else planned)
 
 
 @dataclass
@@ -89,21 +94,29 @@ class Inputs:
         self.mode = "pressure"
         self.input_at = now
 
-    def put_targets(self, rows: np.ndarray, now: float, seq: int = 0, stamp_us: int = 0) -> bool:
-        """TARGET (y, z) mm rows; False, and counted under ``no-ppc``, without a pipeline."""
+    def put_targets(
+        self,
+        rows: np.ndarray,
+        now: float,
+        seq: int = 0,
+        stamp_us: int = 0,
+        planned: int | None = None,
+    ) -> bool:
+        """TARGET (y, z) mm rows (of which ``planned`` came from the sender, default all);
+        False, and counted under ``no-ppc``, without a pipeline."""
         if self.ppc_unavailable is not None:
             self.refused["no-ppc"] += 1
             return False
-        self.targets = _chunk(rows, 2, now, seq, stamp_us)
+        self.targets = _chunk(rows, 2, now, seq, stamp_us, planned)
         self.mode = "target"
         self.input_at = now
         return True
 
     def plan_until(self, period: float) -> float | None:
-        """When the newest chunk's last row is due (arrival + rows − 1 ticks): the plan
-        that bridges lost datagrams until then."""
+        """When the newest chunk's last planned row is due (arrival + planned − 1 ticks): the
+        plan that bridges lost datagrams until then."""
         chunk = self.targets if self.mode == "target" else self.pressure
-        return None if chunk is None else chunk.at + (len(chunk.rows) - 1) * period
+        return None if chunk is None else chunk.at + (chunk.planned - 1) * period
 
     def put_command(self, command: Command, now: float) -> None:
         if len(self.commands) >= MAX_QUEUED_COMMANDS:  # a flood between two ticks
@@ -129,12 +142,19 @@ def route(inputs: Inputs, torso: TorsoCompensation, msg: Message, now: float) ->
     if msg.kind is Kind.PRESSURE:
         inputs.put_pressure(np.asarray(body), now, msg.seq, msg.stamp_us)
     elif msg.kind is Kind.TARGET:
-        inputs.put_targets(np.asarray(body), now, msg.seq, msg.stamp_us)
-    elif msg.kind is Kind.TORSO:
+        if inputs.put_targets(np.asarray(body), now, msg.seq, msg.stamp_us):
+            torso.on_base()
+    elif msg.kind in (Kind.TORSO, Kind.TARGET_WORLD):
         if inputs.ppc_unavailable is not None:
             inputs.refused["no-ppc"] += 1
         else:
-            inputs.put_targets(torso.targets(np.asarray(body)), now, msg.seq, msg.stamp_us)
+            rows = np.asarray(body)
+            composed = (
+                torso.on_torso(rows, now, msg.stamp_us)
+                if msg.kind is Kind.TORSO
+                else torso.on_world(rows, now)
+            )
+            inputs.put_targets(composed, now, msg.seq, msg.stamp_us, planned=len(rows))
     elif msg.kind is Kind.COMMAND:
         inputs.put_command(body, now)  # type: ignore[arg-type]
     elif msg.kind is Kind.MOCAP:

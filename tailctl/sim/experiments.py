@@ -19,6 +19,7 @@ from tailctl.control.metrics import hysteresis_rate, rise_time
 from tailctl.control.valves import ValveController
 from tailctl.hal.valves import ValveState
 from tailctl.sim.analysis import enclosing_circle, peak_speed
+from tailctl.sim.base import MovingBase
 from tailctl.sim.params import CHAMBERS_PER_SEGMENT, N_CHANNELS, TwinParams
 from tailctl.sim.rig import SimRig
 
@@ -290,22 +291,33 @@ class BenchResult:
     realtime_factor: float
     loop_realtime_factor: float
     steps_per_s: float
+    # Twin steps in this process's CPU time: on a shared machine the wall clock also counts
+    # the time other processes had the core.
+    cpu_realtime_factor: float
 
 
-def bench(cfg: Config, seconds: float = 20.0, params: TwinParams | None = None, seed: int = 0):
-    """Lock-step speed with all 20 valves switching: twin alone and with the drivers' tick."""
+def bench(
+    cfg: Config,
+    seconds: float = 20.0,
+    params: TwinParams | None = None,
+    seed: int = 0,
+    base: MovingBase | None = None,
+):
+    """Lock-step speed with all 20 valves switching: twin alone and with the drivers' tick
+    (on ``base``, a moving torso, when given)."""
     rng = np.random.default_rng(seed)
-    with SimRig(cfg, params, seed) as rig:
+    with SimRig(cfg, params, seed, base=base) as rig:
         twin, hw = rig.twin, rig.hardware
         twin.step(TICK_S)  # compile and warm up outside the timing
-        twin_wall = 0.0
+        twin_wall = twin_cpu = 0.0
         start = time.perf_counter()
         for _ in range(round(seconds / TICK_S)):
             hw.read()
             hw.valves.write([ValveState(int(s)) for s in rng.integers(0, 3, N_CHANNELS)])
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             twin.step(TICK_S)
             twin_wall += time.perf_counter() - t
+            twin_cpu += time.process_time() - c
         loop_wall = time.perf_counter() - start
         sim_s = twin.time - TICK_S
         steps = sim_s / twin.dt
@@ -316,4 +328,5 @@ def bench(cfg: Config, seconds: float = 20.0, params: TwinParams | None = None, 
         realtime_factor=sim_s / twin_wall,
         loop_realtime_factor=sim_s / loop_wall,
         steps_per_s=steps / twin_wall,
+        cpu_realtime_factor=sim_s / twin_cpu,
     )
