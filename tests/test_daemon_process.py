@@ -110,7 +110,9 @@ def test_run_sim_reaches_setpoints_notifies_systemd_and_stops_on_sigterm(tmp_pat
     try:
         port = daemon.port()
         messages: list[str] = []
-        # The CLI a person would use: resume, then re-send the set-points every tick.
+        # The CLI a person would use: resume, then re-send the set-points every tick, for
+        # longer than the test can take (it is terminated below): a sender that finished
+        # while a loaded machine was still filling the chambers would leave the daemon in HOLD.
         send = subprocess.Popen(
             [
                 *TAILCTL,
@@ -119,7 +121,7 @@ def test_run_sim_reaches_setpoints_notifies_systemd_and_stops_on_sigterm(tmp_pat
                 *map(str, SETPOINTS),
                 "--resume",
                 "--for",
-                "8",
+                "60",
                 "--port",
                 str(port),
             ],
