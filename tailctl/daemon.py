@@ -195,22 +195,46 @@ class TickRecord:
     written_at: float  # time.monotonic() right after the valve write (for latency figures)
 
 
+#: Ticks of lateness kept for the percentiles (33 min at 50 Hz).
+LATENESS_KEPT = 100_000
+
+
 @dataclass
 class LoopStats:
-    """Deadline-loop figures, written by the loop thread, read by telemetry and benchmarks."""
+    """Deadline-loop figures, written by the loop thread, read by telemetry and benchmarks.
+
+    Lateness goes into a preallocated ring, so the tick allocates nothing for it and the
+    memory is the same after a minute and after a month (a deque of floats grew by 3.2 MB
+    until it was full: the soak's RSS growth).
+    """
 
     overruns: int = 0
     skipped: int = 0
     streak: int = 0
-    lateness_s: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
+    lateness_s: np.ndarray = field(default_factory=lambda: np.zeros(LATENESS_KEPT))
+    samples: int = 0
     last_lateness_s: float = 0.0
     max_lateness_s: float = 0.0
     cpu_s: float = 0.0
 
+    def add_lateness(self, late: float) -> None:
+        self.lateness_s[self.samples % len(self.lateness_s)] = late
+        self.samples += 1
+        self.last_lateness_s = late
+        self.max_lateness_s = max(self.max_lateness_s, late)
+
+    def recent_lateness_s(self) -> np.ndarray:
+        """The kept lateness figures, oldest first (a copy)."""
+        ring, n = self.lateness_s, len(self.lateness_s)
+        if self.samples <= n:
+            return ring[: self.samples].copy()
+        i = self.samples % n
+        return np.concatenate((ring[i:], ring[:i]))
+
     def lateness_us(self) -> dict[str, float]:
-        if not self.lateness_s:
+        lat = self.recent_lateness_s() * 1e6
+        if not lat.size:
             return {"p50": math.nan, "p99": math.nan, "max": math.nan}
-        lat = np.fromiter(self.lateness_s, float) * 1e6
         p50, p99 = np.percentile(lat, [50, 99])
         return {"p50": float(p50), "p99": float(p99), "max": float(lat.max())}
 
@@ -519,10 +543,7 @@ class DeadlineLoop:
                     sleep(wake - t)
                 while clock() < deadline:
                     pass
-                late = clock() - deadline
-                stats.lateness_s.append(late)
-                stats.last_lateness_s = late
-                stats.max_lateness_s = max(stats.max_lateness_s, late)
+                stats.add_lateness(clock() - deadline)
                 daemon.tick(deadline)
                 deadline += period
                 end = clock()
@@ -534,7 +555,7 @@ class DeadlineLoop:
                     stats.streak += 1
                     deadline += missed * period
                     if self.on_overrun is not None:
-                        self.on_overrun(missed, over, late, daemon.stages_s)
+                        self.on_overrun(missed, over, stats.last_lateness_s, daemon.stages_s)
                 else:
                     stats.streak = 0
                     self._collect(deadline - end, daemon.ticks)

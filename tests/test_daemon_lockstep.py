@@ -9,7 +9,7 @@ import pytest
 
 from tailctl.config import Config, load, with_backend
 from tailctl.control.safety import Command, State
-from tailctl.daemon import Daemon, LockStep
+from tailctl.daemon import Daemon, LockStep, LoopStats
 from tailctl.hal.rig import MockBuses, mock_buses, open_hardware
 from tailctl.hal.valves import valve_openings
 from tailctl.sim.twin import TailTwin
@@ -252,3 +252,18 @@ def test_pressure_chunk_is_a_plan_one_row_per_tick():
     daemon.inputs.put_pressure(plan, steps.now)
     got = [steps.tick().setpoints[0] for _ in range(4)]
     assert got == [100.0, 105.0, 110.0, 110.0]  # the last row holds once the plan runs out
+
+
+def test_loop_lateness_ring_keeps_the_newest_in_order_without_growing():
+    stats = LoopStats(lateness_s=np.zeros(5))
+    assert np.isnan(stats.lateness_us()["p50"])
+    for late in range(1, 4):
+        stats.add_lateness(float(late))
+    assert stats.recent_lateness_s().tolist() == [1.0, 2.0, 3.0]
+    ring = stats.lateness_s
+    for late in range(4, 9):
+        stats.add_lateness(float(late))
+    assert stats.lateness_s is ring and ring.shape == (5,)
+    assert stats.recent_lateness_s().tolist() == [4.0, 5.0, 6.0, 7.0, 8.0]
+    assert stats.last_lateness_s == 8.0 and stats.max_lateness_s == 8.0
+    assert stats.lateness_us()["max"] == 8e6 and stats.lateness_us()["p50"] == 6e6

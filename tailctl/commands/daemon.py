@@ -326,7 +326,7 @@ def bench_loop(
         wall, cpu = time.monotonic() - wall0, _cpu_s() - cpu0 - sender.cpu_s
         daemon.inputs.request_stop("bench done")
         code = await task
-        lat = np.fromiter(daemon.loop.lateness_s, float)[WARMUP_TICKS:] * 1e6
+        lat = daemon.loop.recent_lateness_s()[WARMUP_TICKS:] * 1e6
         udp = np.asarray(latencies) * 1e6
         figures.update(
             rate_hz=rate_hz,
