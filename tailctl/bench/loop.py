@@ -194,7 +194,7 @@ def bench_loop(
 
         async def measure(span_s: float) -> _Window:
             nonlocal drained
-            first, wall0 = len(daemon.loop.lateness_s), time.monotonic()
+            first, wall0 = daemon.loop.samples, time.monotonic()
             cpu0 = _cpu_s() - sender.cpu_s
             tick0, loop0 = daemon.loop.cpu_s, time.thread_time()
             while (left := span_s - (time.monotonic() - wall0)) > 0:
@@ -209,7 +209,7 @@ def bench_loop(
             cpu = _cpu_s() - sender.cpu_s - cpu0
             tick, loop = daemon.loop.cpu_s - tick0, time.thread_time() - loop0
             wall = time.monotonic() - wall0
-            return _Window(wall, cpu, tick, loop, first, len(daemon.loop.lateness_s))
+            return _Window(wall, cpu, tick, loop, first, daemon.loop.samples)
 
         windows: dict[str, list[_Window]] = {"without_client": [], "with_client": []}
         try:  # however the measuring ends, the daemon is stopped (its thread would hang on)
@@ -236,7 +236,7 @@ def bench_loop(
             code = await task
         wall = sum(w.wall_s for w in all_windows)
         cpu = sum(w.cpu_s for w in all_windows)
-        lat = np.fromiter(daemon.loop.lateness_s, float)[WARMUP_TICKS:] * 1e6
+        lat = daemon.loop.recent_lateness_s()[WARMUP_TICKS:] * 1e6
         udp = np.asarray(latencies) * 1e6
         figures.update(
             rate_hz=rate_hz,
@@ -257,7 +257,7 @@ def bench_loop(
             sched=runtime.loop_thread.sched,
         )
         if viz_client:
-            every = np.fromiter(daemon.loop.lateness_s, float)
+            every = daemon.loop.recent_lateness_s()
             without = _window_figures(windows["without_client"], every)
             with_client = _window_figures(windows["with_client"], every)
             figures["viz"] = {
