@@ -11,7 +11,7 @@ import torch
 
 from tailctl.learn import export as ex
 from tailctl.learn.metadata import MetadataError, ModelMetadata
-from tailctl.learn.nets import TABLE_I, build
+from tailctl.learn.nets import DEFAULT, TABLE_I, build
 from tailctl.learn.train import TrainConfig, fit
 from tailctl.ppc.models import load_net
 
@@ -32,7 +32,7 @@ def _synthetic(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray
 def small_fk():
     rng = np.random.default_rng(0)
     x, y = _synthetic(1200, rng)
-    spec = dataclasses.replace(TABLE_I["fk"], hidden=12, fc1=10)
+    spec = dataclasses.replace(DEFAULT["fk"], hidden=12, fc1=10)  # with the play front end
     torch.manual_seed(0)
     net = build("fk", x, y, spec)
     fit(
@@ -64,7 +64,7 @@ def exported(small_fk, tmp_path_factory):
 
 def test_streaming_onnx_equals_sequence_onnx_over_a_sequence(exported):
     out, meta, x_test = exported
-    hidden = meta.hidden
+    hidden = meta.state_size
     stream = ex.run_stream(ex._session(out / "fk.onnx"), x_test, hidden)
     whole = ex.run_sequence(ex._session(out / "fk.seq.onnx"), x_test, hidden)
     assert stream.shape == whole.shape == (200, 2)
@@ -83,7 +83,9 @@ def test_metadata_describes_the_graph_and_the_runtime_accepts_it(exported):
     assert back.onnx["stream_inputs"] == ["x", "h0", "c0"]
     back.check_files(out)
     loaded = load_net(out, "fk")
-    assert loaded.state_shape == (1, 1, 12)
+    # 12 LSTM units + 3 play operators on each of the 10 pressures.
+    assert loaded.state_shape == (1, 1, 12 + 30)
+    assert back.architecture["play"] == list(DEFAULT["fk"].play)
 
 
 def test_corrupted_metadata_is_rejected_with_the_file_name(exported, tmp_path):
@@ -131,3 +133,24 @@ def test_gru_exports_with_hidden_state_only(tmp_path):
     a = ex.run_stream(sess, tip[:40], 6)
     b = ex.run_sequence(ex._session(tmp_path / "ik_gru.seq.onnx"), tip[:40], 6)
     assert np.max(np.abs(a - b)) <= 1e-4
+
+
+def test_play_front_end_is_a_play_operator_carried_in_the_state():
+    spec = dataclasses.replace(DEFAULT["fk"], hidden=4, fc1=4, play=(0.5,))
+    unit = np.array([[-1.0], [1.0]])  # mean 0, std 1: normalisation is the identity
+    net = build("fk", unit, np.hstack([unit, unit]), spec)
+    # Unit std: a half-width 0.5 band. Up to 2, back to 1.2: the operator stays at 1.7.
+    x = torch.tensor([[[0.0], [2.0], [1.2]]])
+    inp, last = net._front(x, torch.zeros(1, 1))
+    assert inp[0, :, 1].tolist() == pytest.approx([0.0, 1.5, 1.5])
+    assert float(last) == pytest.approx(1.5)
+    # One tick at a time through the state gives the same as the whole sequence.
+    state = net.zero_state(1)
+    with torch.no_grad():
+        whole, _ = net(x, net.zero_state(1))
+        steps = []
+        for t in range(3):
+            y, state = net(x[:, t : t + 1], state)
+            steps.append(y)
+    assert torch.allclose(torch.cat(steps, 1), whole, atol=1e-6)
+    assert float(state[0][0, 0, -1]) == pytest.approx(1.5)

@@ -8,10 +8,11 @@ only); ``record`` and ``dataset`` need numpy and the twin.
 from __future__ import annotations
 
 import argparse
+import functools
 import shlex
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -26,6 +27,26 @@ NET_CHOICES = ("fk", "ik", "ikp", "pcomp", "gru", "all")
 
 def _say(msg: str) -> None:
     print(msg, flush=True)
+
+
+Handler = Callable[[argparse.Namespace], int]
+
+
+def _one_line_errors(handler: Handler) -> Handler:
+    """Bad data, a missing checkpoint or an inconsistent model: one line, not a traceback."""
+
+    @functools.wraps(handler)
+    def run(args: argparse.Namespace) -> int:
+        from tailctl.learn.dataset import DatasetError
+        from tailctl.learn.metadata import MetadataError
+
+        try:
+            return handler(args)
+        except (DatasetError, MetadataError, FileNotFoundError) as exc:
+            print(f"tailctl: {args.verb}: {exc}", file=sys.stderr)
+            return EXIT_FAULT
+
+    return run
 
 
 def _command_line(
@@ -89,6 +110,7 @@ def _record(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------------------------- dataset
 
 
+@_one_line_errors
 def _dataset_build(args: argparse.Namespace) -> int:
     from tailctl.learn import dataset as dsmod
 
@@ -133,8 +155,8 @@ def _dataset_build(args: argparse.Namespace) -> int:
         f", test {info['test']}"
     )
     _say(
-        f"dataset: mocap latency removed (ms) {info['latency_ms']}; pressure->motion lag by "
-        f"cross-correlation (ms) {info['xcorr_lag_ms']}"
+        f"dataset: camera latency removed (ms) {info['latency_ms']}; pressure->motion lag by "
+        f"cross-correlation (ms, kept: the tail's own response) {info['xcorr_lag_ms']}"
     )
     _say(f"dataset: {path} ({info['fingerprint']})")
     return EXIT_OK
@@ -157,9 +179,9 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
 def _spec(args: argparse.Namespace, name: str) -> NetSpec:
     import dataclasses
 
-    from tailctl.learn.nets import TABLE_I
+    from tailctl.learn.nets import CONFIGS
 
-    spec = TABLE_I[name]
+    spec = CONFIGS[args.recipe][name]
     if args.hidden:
         spec = dataclasses.replace(spec, hidden=args.hidden)
     if args.fc1:
@@ -171,6 +193,7 @@ TRAIN_OPTIONS = (
     ("--data", "data"),
     ("--run", "run"),
     ("--models", "models"),
+    ("--recipe", "recipe"),
     ("--seed", "seed"),
     ("--max-epochs", "max_epochs"),
     ("--patience", "patience"),
@@ -183,6 +206,7 @@ TRAIN_OPTIONS = (
 )
 
 
+@_one_line_errors
 def _train(args: argparse.Namespace) -> int:
     import torch
 
@@ -222,6 +246,7 @@ def _train(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+@_one_line_errors
 def _export(args: argparse.Namespace) -> int:
     import torch
 
@@ -286,9 +311,10 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     build.add_argument(
         "--mocap-latency",
         default="auto",
-        help="mocap latency to remove: ms, 'header' (declared by the mocap "
-        "source), 'xcorr' (cross-correlation: camera latency + the tail's "
-        "response lag), 'auto' (header if declared, else xcorr; default)",
+        help="camera latency to remove: ms (declared or measured in a calibration), "
+        "'header' (declared by the mocap source), 'auto' (header if declared, else none; "
+        "default). The pressure->motion lag is printed, never removed (it is mostly the "
+        "tail's own response)",
     )
     build.add_argument("--source", default="", help="free text stored in the data set")
     build.add_argument("--csv", action="store_true", help="sources are CSV files")
@@ -305,6 +331,13 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     tr.add_argument("--data", required=True, help="data set from `tailctl dataset build`")
     tr.add_argument("--run", default="runs/latest", help="folder for checkpoints and report")
     tr.add_argument("--models", help="train all: export here (default RUN/models)")
+    tr.add_argument(
+        "--recipe",
+        choices=("default", "table1"),
+        default="default",
+        help="net configuration: 'default' (play front end, Adam 0.003, no dropout: the "
+        "measured best) or 'table1' (the paper's Table I, for comparison)",
+    )
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--max-epochs", type=int, default=200)
     tr.add_argument("--patience", type=int, default=15, help="early-stopping patience")

@@ -138,7 +138,7 @@ def choose_test_sets(n_sets: int, n_test: int) -> list[int]:
     return list(range(n_sets - n_test, n_sets))
 
 
-LATENCY_MODES = ("auto", "header", "xcorr")
+LATENCY_MODES = ("auto", "header")
 
 
 def set_from_recording(
@@ -146,11 +146,12 @@ def set_from_recording(
 ) -> SetData:
     """One recording directory → one set on the 50 Hz grid.
 
-    ``latency`` is the mocap latency to remove: seconds, or ``"header"`` (what the mocap
-    source declared in the recording header as ``mocap_latency_s``), ``"xcorr"`` (the
-    cross-correlation estimate, `sync.estimate_latency`: camera latency plus the tail's own
-    response lag, so an upper bound), or ``"auto"`` (header if declared, else xcorr). The
-    cross-correlation lag is computed and kept in every case, for the record.
+    ``latency`` is the camera latency to remove: seconds (declared by the lab or measured
+    in a separate calibration), ``"header"`` (what the mocap source declared in the
+    recording header as ``mocap_latency_s``; an error if it declared none) or ``"auto"``
+    (the header's if declared, else none: the mocap stamps are taken as the pose times).
+    The pressure → motion lag by cross-correlation is computed and kept for the record but
+    never removed: it is mostly the tail's own response, which FK must learn, not lose.
     """
     rec = read_recording(path)
     ticks, mocap = rec.ticks, rec.mocap
@@ -166,8 +167,7 @@ def set_from_recording(
             raise DatasetError(f"latency mode {latency!r} not one of {LATENCY_MODES}")
         if latency == "header" and declared is None:
             raise DatasetError(f"{path}: header declares no mocap_latency_s")
-        use_header = latency == "header" or (latency == "auto" and declared is not None)
-        latency_s = float(declared) if use_header else xcorr
+        latency_s = 0.0 if declared is None else float(declared)
     else:
         latency_s = float(latency)
     try:

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import onnx
 import onnxruntime as ort
 import torch
 from torch import nn
@@ -35,8 +36,8 @@ ROLES = {
 }
 
 
-class ExportError(RuntimeError):
-    """The exported graph does not reproduce the PyTorch net."""
+class ExportError(md.MetadataError):
+    """The exported graph does not reproduce the PyTorch net (so no valid model files)."""
 
 
 class _Graph(nn.Module):
@@ -73,6 +74,11 @@ def _export(net: SeqNet, path: Path, steps: int | None) -> None:
             opset_version=OPSET,
             dynamo=False,
         )
+    # The play front end's Loop hides the state width from shape inference: state it.
+    model = onnx.load(str(path))
+    for value in model.graph.output[1:]:
+        value.type.tensor_type.shape.dim[2].dim_value = net.state_size
+    onnx.save(model, str(path))
 
 
 def _session(path: Path) -> ort.InferenceSession:
@@ -82,10 +88,10 @@ def _session(path: Path) -> ort.InferenceSession:
     return ort.InferenceSession(str(path), sess_options=so, providers=["CPUExecutionProvider"])
 
 
-def run_stream(sess: ort.InferenceSession, x: np.ndarray, hidden: int) -> np.ndarray:
+def run_stream(sess: ort.InferenceSession, x: np.ndarray, state_size: int) -> np.ndarray:
     """Step a streaming graph over x [T, F] from the zero state; outputs [T, O]."""
     ins = [i.name for i in sess.get_inputs()]
-    state = [np.zeros((1, 1, hidden), np.float32) for _ in ins[1:]]
+    state = [np.zeros((1, 1, state_size), np.float32) for _ in ins[1:]]
     ys = []
     for row in np.asarray(x, np.float32):
         out = sess.run(None, {"x": row[None, None], **dict(zip(ins[1:], state, strict=True))})
@@ -94,10 +100,10 @@ def run_stream(sess: ort.InferenceSession, x: np.ndarray, hidden: int) -> np.nda
     return np.asarray(ys)
 
 
-def run_sequence(sess: ort.InferenceSession, x: np.ndarray, hidden: int) -> np.ndarray:
+def run_sequence(sess: ort.InferenceSession, x: np.ndarray, state_size: int) -> np.ndarray:
     ins = [i.name for i in sess.get_inputs()]
     feed = {"x": np.asarray(x, np.float32)[None]}
-    feed.update({n: np.zeros((1, 1, hidden), np.float32) for n in ins[1:]})
+    feed.update({n: np.zeros((1, 1, state_size), np.float32) for n in ins[1:]})
     return sess.run(None, feed)[0][0]
 
 
@@ -107,7 +113,7 @@ def verify(net: SeqNet, stream: Path, sequence: Path, x: np.ndarray) -> float:
     scale = net.y_std.double().numpy()
     worst = 0.0
     for path, runner in ((stream, run_stream), (sequence, run_sequence)):
-        got = runner(_session(path), x, net.spec.hidden)
+        got = runner(_session(path), x, net.state_size)
         err = float(np.max(np.abs(got - ref) / scale))
         if not np.isfinite(err) or err > VERIFY_TOL:
             raise ExportError(f"{path}: ONNX differs from PyTorch by {err:.3g} (std units)")
@@ -124,10 +130,12 @@ def export(
     train_rmse: dict[str, float],
     test_rmse_sets: list[dict[str, float]],
     command: str,
-    inputs: list[str] | None = None,
-    outputs: list[str] | None = None,
+    baseline: dict[str, Any] | None = None,
 ) -> md.ModelMetadata:
-    """Write ``<name>.onnx``, ``<name>.seq.onnx`` and ``<name>.json`` into ``directory``."""
+    """Write ``<name>.onnx``, ``<name>.seq.onnx`` and ``<name>.json`` into ``directory``.
+
+    Feature names follow the net's own sizes, so a data set of any channel count exports.
+    """
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
     net.eval()
@@ -135,7 +143,8 @@ def export(
     _export(net, stream, 1)
     _export(net, sequence, None)
     verify(net, stream, sequence, x_check)
-    std_in, std_out = md.feature_names(name)
+    channels = net.n_in if name == "fk" else net.n_out
+    std_in, std_out = md.feature_names(name, channels)
     ins, outs = _io_names(net.spec.cell)
     keys = md.rmse_keys(name)
     test_mean = {k: float(np.mean([s[k] for s in test_rmse_sets])) for k in keys}
@@ -148,9 +157,10 @@ def export(
             "fc1": net.spec.fc1,
             "dropout": net.spec.dropout,
             "layers": 1,
+            "play": list(net.spec.play),
         },
-        inputs=inputs or std_in,
-        outputs=outputs or std_out,
+        inputs=std_in,
+        outputs=std_out,
         onnx={
             "stream": stream.name,
             "sequence": sequence.name,
@@ -159,7 +169,7 @@ def export(
             "stream_outputs": outs,
             "sha256": {p.name: md.sha256_file(p) for p in (stream, sequence)},
         },
-        state={"initial": "zeros", "shape": [1, 1, net.spec.hidden]},
+        state={"initial": "zeros", "shape": [1, 1, net.state_size]},
         normalisation={
             "in_graph": True,
             "input_mean": net.x_mean.double().tolist(),
@@ -177,6 +187,7 @@ def export(
         created=dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
         tailctl_version=__version__,
         torch_version=torch.__version__,
+        baseline=baseline or {},
     )
     meta.validate(str(out / f"{name}.json"))
     meta.write(out)

@@ -14,8 +14,9 @@ pressures), ``pcomp`` (tip error → pressure correction), ``ik_gru`` (IK with a
 
 ONNX graphs (opset in ``onnx.opset``), all float32, batch 1:
 
-* streaming, LSTM: inputs ``x[1,1,F]``, ``h0[1,1,H]``, ``c0[1,1,H]`` → outputs ``y[1,1,O]``,
-  ``h1[1,1,H]``, ``c1[1,1,H]``; feed ``h1``/``c1`` back as the next tick's ``h0``/``c0``.
+* streaming, LSTM: inputs ``x[1,1,F]``, ``h0[1,1,S]``, ``c0[1,1,S]`` → outputs ``y[1,1,O]``,
+  ``h1[1,1,S]``, ``c1[1,1,S]``; feed ``h1``/``c1`` back as the next tick's ``h0``/``c0``.
+  S = H + P (``state.shape``): the cell's H plus the play front end's P, opaque to a runtime.
 * streaming, GRU: inputs ``x``, ``h0`` → outputs ``y``, ``h1`` (no cell state).
 * sequence: the same names, but ``x[1,T,F]`` and ``y[1,T,O]`` with T dynamic; ``h1``/``c1``
   are the state after the last step, so a sequence run can be continued by streaming.
@@ -29,16 +30,21 @@ JSON keys (``format == "tailctl-model/1"``)::
     format          "tailctl-model/1"
     name            "fk" | "ik" | "ikp" | "pcomp" | "ik_gru"
     role            what the net maps, one line of prose
-    architecture    {"cell": "lstm"|"gru", "hidden": H, "fc1": N, "dropout": 0.5, "layers": 1}
+    architecture    {"cell": "lstm"|"gru", "hidden": H, "fc1": N, "dropout": 0.5, "layers": 1,
+                     "play": [r…]}: play-operator half-widths (input-std units) of the
+                    Prandtl–Ishlinskii front end, [] for none; with K of them on F inputs
+                    the front end keeps P = K·F outputs as state (`tailctl.learn.nets`)
     inputs          list of feature names in order, length F, e.g. FK ["p0_kpa", …, "p9_kpa"]
                     (kPa abs, channel k), IK/IKP ["y_mm", "z_mm"], P-comp ["ey_mm", "ez_mm"]
                     (target minus FK estimate)
     outputs         list of output names in order, length O: FK ["y_mm", "z_mm"], IK/IKP
                     ["p0_kpa", …, "p9_kpa"], P-comp ["dp0_kpa", …, "dp9_kpa"]
+                    (any channel count N ≥ 1: p0_kpa … p{N-1}_kpa; the file format does not
+                    fix N, the valve bank that runs the PPC does, and checks it there)
     onnx            {"stream": "<name>.onnx", "sequence": "<name>.seq.onnx", "opset": int,
                      "stream_inputs": ["x","h0","c0"], "stream_outputs": ["y","h1","c1"],
                      "sha256": {"<file>": hex digest}}   (GRU: no c0/c1)
-    state           {"initial": "zeros", "shape": [1, 1, H]}
+    state           {"initial": "zeros", "shape": [1, 1, H + P]}
     normalisation   {"in_graph": true, "input_mean": [F], "input_std": [F],
                      "output_mean": [O], "output_std": [O]}
     sample_period_s 0.02 (one tick; the net was trained at this rate)
@@ -50,6 +56,11 @@ JSON keys (``format == "tailctl-model/1"``)::
     train_rmse      FK {"y_mm", "z_mm"}; IK/IKP/ik_gru/P-comp {"kpa"} (streaming evaluation)
     test_rmse       same keys, mean over the test sets
     test_rmse_sets  list of per-test-set dicts with the same keys
+    baseline        the linear FIR the net was scored against on the same split
+                    (`tailctl.learn.baseline`): {"kind": "fir", "taps": int, "inputs": what
+                    its history is of, "test_rmse": {same keys}, "test_rmse_sets": [...],
+                    "ratio": {key: net test RMSE / FIR test RMSE}}; {} when not fitted
+                    (P-comp: its targets are optimised, there is no recorded history)
     command         the exact command line that produced the files
     created         ISO-8601 UTC; tailctl_version; torch_version
 
@@ -78,19 +89,20 @@ class MetadataError(ValueError):
     """A model metadata file that is missing, malformed or inconsistent; names the file."""
 
 
-def pressure_names(prefix: str = "p") -> list[str]:
-    return [f"{prefix}{k}_kpa" for k in range(N_CHANNELS)]
+def pressure_names(prefix: str = "p", n: int = N_CHANNELS) -> list[str]:
+    return [f"{prefix}{k}_kpa" for k in range(n)]
 
 
-def feature_names(name: str) -> tuple[list[str], list[str]]:
-    """(input names, output names) of a standard network."""
+def feature_names(name: str, n_channels: int = N_CHANNELS) -> tuple[list[str], list[str]]:
+    """(input names, output names) of a standard network on ``n_channels`` pressures."""
     tip = ["y_mm", "z_mm"]
+    p = pressure_names(n=n_channels)
     table = {
-        "fk": (pressure_names(), tip),
-        "ik": (tip, pressure_names()),
-        "ikp": (tip, pressure_names()),
-        "ik_gru": (tip, pressure_names()),
-        "pcomp": (["ey_mm", "ez_mm"], pressure_names("dp")),
+        "fk": (p, tip),
+        "ik": (tip, p),
+        "ikp": (tip, p),
+        "ik_gru": (tip, p),
+        "pcomp": (["ey_mm", "ez_mm"], pressure_names("dp", n_channels)),
     }
     if name not in table:
         raise MetadataError(f"unknown network name {name!r} (expected one of {NAMES})")
@@ -129,6 +141,8 @@ class ModelMetadata:
     created: str
     tailctl_version: str
     torch_version: str
+    # Optional on read: models exported before the baseline existed still load.
+    baseline: dict[str, Any] = field(default_factory=dict)
     format: str = field(default=FORMAT)
 
     @property
@@ -138,6 +152,16 @@ class ModelMetadata:
     @property
     def hidden(self) -> int:
         return int(self.architecture["hidden"])
+
+    @property
+    def state_size(self) -> int:
+        """H + P: the cell's state plus the play front end's outputs."""
+        return self.hidden + len(self.architecture.get("play", [])) * len(self.inputs)
+
+    @property
+    def channels(self) -> int:
+        """Pressure channels: FK's inputs, every other net's outputs."""
+        return len(self.inputs if self.name == "fk" else self.outputs)
 
     def norm(self, key: str) -> np.ndarray:
         return np.asarray(self.normalisation[key], dtype=np.float64)
@@ -155,10 +179,10 @@ class ModelMetadata:
         if d.get("format") != FORMAT:
             raise MetadataError(f"{where}: format is {d.get('format')!r}, expected {FORMAT!r}")
         names = {f for f in cls.__dataclass_fields__}
-        missing = sorted(names - d.keys())
+        missing = sorted(names - d.keys() - {"baseline"})
         if missing:
             raise MetadataError(f"{where}: missing keys {missing}")
-        meta = cls(**{k: d[k] for k in names})
+        meta = cls(**{k: d[k] for k in names if k in d})
         meta.validate(where)
         return meta
 
@@ -179,6 +203,14 @@ class ModelMetadata:
             raise MetadataError(f"{where}: name {self.name!r} not one of {NAMES}")
         if self.cell not in ("lstm", "gru"):
             raise MetadataError(f"{where}: architecture.cell {self.cell!r} not lstm|gru")
+        if self.channels < 1:
+            raise MetadataError(f"{where}: no pressure channels")
+        want_in, want_out = feature_names(self.name, self.channels)
+        if self.inputs != want_in or self.outputs != want_out:
+            raise MetadataError(
+                f"{where}: features {self.inputs} -> {self.outputs}, "
+                f"expected {want_in} -> {want_out}"
+            )
         n_in, n_out = len(self.inputs), len(self.outputs)
         for key, n in (
             ("input_mean", n_in),
@@ -191,8 +223,8 @@ class ModelMetadata:
                 raise MetadataError(f"{where}: normalisation.{key} must list {n} numbers")
             if key.endswith("std") and min(values) <= 0:
                 raise MetadataError(f"{where}: normalisation.{key} has a non-positive entry")
-        if self.state.get("shape") != [1, 1, self.hidden]:
-            raise MetadataError(f"{where}: state.shape must be [1, 1, {self.hidden}]")
+        if self.state.get("shape") != [1, 1, self.state_size]:
+            raise MetadataError(f"{where}: state.shape must be [1, 1, {self.state_size}]")
         expected_lookahead = IKP_LOOKAHEAD if self.name == "ikp" else 0
         if self.lookahead != expected_lookahead:
             raise MetadataError(f"{where}: lookahead of {self.name} must be {expected_lookahead}")

@@ -20,8 +20,9 @@ import torch
 from tailctl.learn import dataset as dsmod
 from tailctl.learn import export as exmod
 from tailctl.learn import pcomp
+from tailctl.learn.baseline import FIR_TAPS, fit_fir, rmse_per_output
 from tailctl.learn.metadata import rmse_keys
-from tailctl.learn.nets import TABLE_I, NetSpec, SeqNet, build
+from tailctl.learn.nets import DEFAULT, NetSpec, SeqNet, build
 from tailctl.learn.train import TrainConfig, fit, stream_rmse
 
 Log = Callable[[str], None]
@@ -54,6 +55,48 @@ def _pooled_rmse(net: SeqNet, pairs: Sequence[tuple[np.ndarray, np.ndarray]]) ->
     return np.sqrt(np.sum(sq, axis=0) / sum(len(x) for x, _ in pairs))
 
 
+def fir_baseline(
+    name: str,
+    train_pairs: Sequence[tuple[np.ndarray, np.ndarray]],
+    test_groups: Sequence[Sequence[tuple[np.ndarray, np.ndarray]]],
+    net_test_sets: Sequence[dict[str, float]],
+) -> dict[str, Any]:
+    """The linear FIR on the net's own input history, fitted and scored on the net's split.
+
+    Each test group is one test set of the net: one recorded set, or P-comp's held-out
+    trajectories (pooled over them, as the net's figure is).
+    """
+    fir = fit_fir(train_pairs)
+    sets = []
+    for group in test_groups:
+        sq = [rmse_per_output(fir.predict(x), y) ** 2 * len(x) for x, y in group]
+        pooled = np.sqrt(np.sum(sq, axis=0) / sum(len(x) for x, _ in group))
+        sets.append(rmse_dict(name, pooled))
+    keys = rmse_keys(name)
+    fir_mean = {k: float(np.mean([s[k] for s in sets])) for k in keys}
+    net_mean = {k: float(np.mean([s[k] for s in net_test_sets])) for k in keys}
+    return {
+        "kind": "fir",
+        "taps": FIR_TAPS,
+        "inputs": "history of the net's inputs, 0.64 s",
+        "test_rmse": fir_mean,
+        "test_rmse_sets": sets,
+        "ratio": {k: net_mean[k] / fir_mean[k] for k in keys},
+    }
+
+
+def versus_baseline(name: str, info: dict[str, Any]) -> str:
+    """One line: the net's test RMSE beside the FIR's and their ratio, per output."""
+    base = info["baseline"]
+    parts = []
+    for k in rmse_keys(name):
+        net = float(np.mean([s[k] for s in info["test_rmse_sets"]]))
+        parts.append(
+            f"{k} net {net:.3g} vs FIR {base['test_rmse'][k]:.3g} (ratio {base['ratio'][k]:.2f})"
+        )
+    return f"{name}: test " + ", ".join(parts)
+
+
 def save_checkpoint(path: Path, net: SeqNet, info: dict[str, Any]) -> None:
     tmp = path.with_name(path.name + ".tmp")
     torch.save(
@@ -73,7 +116,7 @@ def load_checkpoint(path: Path) -> tuple[SeqNet, dict[str, Any]]:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no checkpoint (train that net first)")
     ck = torch.load(path, weights_only=False)
-    spec = NetSpec(**ck["spec"])
+    spec = NetSpec(**{**ck["spec"], "play": tuple(ck["spec"].get("play", ()))})
     zeros_in, zeros_out = np.zeros(ck["n_in"]), np.zeros(ck["n_out"])
     net = SeqNet(spec, zeros_in, np.ones(ck["n_in"]), zeros_out, np.ones(ck["n_out"]))
     net.load_state_dict(ck["state_dict"])
@@ -109,13 +152,15 @@ def train_recorded(
         name,
         np.concatenate([x for x, _ in fit_pairs]),
         np.concatenate([y for _, y in fit_pairs]),
-        spec or TABLE_I[name],
+        spec or DEFAULT[name],
     )
     hist = fit(net, fit_pairs, val_pairs, cfg, log, label=name)
+    test_sets = [rmse_dict(name, stream_rmse(net, x, y)) for x, y in test_pairs]
     info = {
         "name": name,
         "train_rmse": rmse_dict(name, _pooled_rmse(net, train_pairs)),
-        "test_rmse_sets": [rmse_dict(name, stream_rmse(net, x, y)) for x, y in test_pairs],
+        "test_rmse_sets": test_sets,
+        "baseline": fir_baseline(name, train_pairs, [[p] for p in test_pairs], test_sets),
         "data": data_info(ds),
         "command": command,
         "x_check": test_pairs[0][0][:200],
@@ -123,6 +168,7 @@ def train_recorded(
     }
     save_checkpoint(run / f"{name}.pt", net, info)
     log(f"{name}: train {info['train_rmse']}  test {info['test_rmse_sets']}")
+    log(versus_baseline(name, info))
     return info
 
 
@@ -165,8 +211,8 @@ def train_pcomp(
     net = build(
         "pcomp",
         dp.error[fit_i].reshape(-1, 2),
-        dp.dp[fit_i].reshape(-1, 10),
-        spec or TABLE_I["pcomp"],
+        dp.dp[fit_i].reshape(-1, dp.dp.shape[-1]),
+        spec or DEFAULT["pcomp"],
     )
     hist = fit(net, fit_pairs, seqs(val_i), cfg, log, label="pcomp")
     fam_stats = {
@@ -176,10 +222,12 @@ def train_pcomp(
         }
         for k, fam in enumerate(pcomp.FAMILIES)
     }
+    test_sets = [rmse_dict("pcomp", _pooled_rmse(net, seqs(test_i)))]
     info = {
         "name": "pcomp",
         "train_rmse": rmse_dict("pcomp", _pooled_rmse(net, fit_pairs)),
-        "test_rmse_sets": [rmse_dict("pcomp", _pooled_rmse(net, seqs(test_i)))],
+        "test_rmse_sets": test_sets,
+        "baseline": fir_baseline("pcomp", fit_pairs, [seqs(test_i)], test_sets),
         "data": {
             **data_info(ds),
             "trajectories": n,
@@ -199,6 +247,7 @@ def train_pcomp(
         f"pcomp: train {info['train_rmse']}  test {info['test_rmse_sets']}  "
         f"FK-sim {info['data']['fk_sim']}"
     )
+    log(versus_baseline("pcomp", info))
     return info
 
 
@@ -228,6 +277,7 @@ def export_run(run: Path, out: Path, names: Sequence[str], log: Log = print) -> 
             ck["train_rmse"],
             ck["test_rmse_sets"],
             ck["command"],
+            ck.get("baseline"),
         )
         keys = rmse_keys(name)
         log(

@@ -1,4 +1,5 @@
-"""The training report: the paper's Table II for our data, plus what every net cost.
+"""The training report: the paper's Table II for our data, every net against its linear FIR
+baseline on the same split, and what every net cost.
 
 Written by `tailctl train all` as ``report.md`` and ``report.json`` in the run folder. Table
 II rows: FK Y and Z RMSE (mm), IK RMSE (kPa), on the training sets and on each test set, all
@@ -35,6 +36,22 @@ def table_ii(infos: dict[str, dict[str, Any]]) -> dict[str, list[float]]:
     return rows
 
 
+def baselines(infos: dict[str, dict[str, Any]]) -> dict[str, dict[str, dict[str, float]]]:
+    """Per net and output key: test RMSE of the net, of the FIR, and net / FIR."""
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for name, info in infos.items():
+        base = info["baseline"]
+        out[name] = {
+            k: {
+                "net": sum(s[k] for s in info["test_rmse_sets"]) / len(info["test_rmse_sets"]),
+                "fir": base["test_rmse"][k],
+                "ratio": base["ratio"][k],
+            }
+            for k in base["ratio"]
+        }
+    return out
+
+
 def build(
     infos: dict[str, dict[str, Any]], seconds: dict[str, float], command: str
 ) -> dict[str, Any]:
@@ -51,6 +68,7 @@ def build(
         "columns": ["train", *[f"test{i + 1}" for i in range(n_test)]],
         "test_mean": {k: test_mean(k) for k in rows},
         "paper_table_ii": PAPER_TABLE_II,
+        "baselines": baselines(infos),
         "goals": {
             "fk_test_mm_max": GOALS["fk_mm"],
             "ik_test_kpa_max": GOALS["ik_kpa"],
@@ -107,6 +125,18 @@ def markdown(rep: dict[str, Any]) -> str:
         f"{'met' if rep['goals']['ik_met'] else 'NOT met'}.",
         "",
     ]
+    lines += [
+        "## Against the linear FIR baseline (same split, test mean)",
+        "",
+        "| Net | Output | Net | FIR | Net / FIR |",
+        "|---|---|---|---|---|",
+    ]
+    for name, keys in rep["baselines"].items():
+        lines += [
+            f"| {name} | {k} | {v['net']:.3f} | {v['fir']:.3f} | {v['ratio']:.2f} |"
+            for k, v in keys.items()
+        ]
+    lines.append("")
     if rep["pcomp"]:
         pc = rep["pcomp"]
         lines += [

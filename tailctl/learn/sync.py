@@ -6,8 +6,9 @@ roughly constant latency. `estimate_latency` finds that constant by cross-correl
 measured tip velocity with the velocity a linear pressure → tip map predicts (the map is
 fitted by least squares at each candidate lag, and the lag with the best correlation wins).
 It is the total lag between chamber pressure and observed motion: camera latency plus
-the tail's own mechanical response, so a lab that knows its camera latency passes it
-explicitly instead.
+the tail's own mechanical response, so the data-set builder records it but never removes
+it (that would delete dynamics FK has to learn); camera latency comes from the recording
+header or the lab.
 """
 
 from __future__ import annotations

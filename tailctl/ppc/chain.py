@@ -27,8 +27,8 @@ from tailctl.ppc.stream import StreamingSession
 
 @dataclass(frozen=True)
 class TickOutput:
-    p_cp: np.ndarray  # (10,) set-points to the valve controller, kPa abs, clipped
-    p_md: np.ndarray  # (10,) IK pressures before compensation
+    p_cp: np.ndarray  # (N,) set-points to the valve controller, kPa abs, clipped
+    p_md: np.ndarray  # (N,) IK pressures before compensation
     t_md: np.ndarray  # (2,) FK of P_md (NaN in ik-only: not computed)
 
 
@@ -150,7 +150,7 @@ def fuse_graph(
         helper.make_node("Clip", ["p_sum" if full else "ik_y", "lo", "hi"], ["p_cp"]),
         helper.make_node("Identity", ["ik_y"], ["p_md"]),
     ]
-    outputs = [helper.make_tensor_value_info(n, f32, [1, 1, 10]) for n in ("p_cp", "p_md")]
+    outputs = [helper.make_tensor_value_info(n, f32, [1, 1, ik.n_out]) for n in ("p_cp", "p_md")]
     if full:
         nodes.append(helper.make_node("Identity", ["fk_y"], ["t_md"]))
         outputs.append(helper.make_tensor_value_info("t_md", f32, vec2))

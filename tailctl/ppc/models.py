@@ -16,12 +16,7 @@ import onnx
 import onnxruntime as ort
 from onnx import numpy_helper
 
-from tailctl.learn.metadata import (
-    MetadataError,
-    ModelMetadata,
-    feature_names,
-    sha256_file,
-)
+from tailctl.learn.metadata import MetadataError, ModelMetadata, sha256_file
 
 #: The folder of shipped models in a source checkout or an installed wheel's data.
 SHIPPED_MODELS = Path(__file__).resolve().parents[2] / "models"
@@ -163,11 +158,6 @@ def read_metadata(directory: Path, name: str) -> ModelMetadata:
         raise ModelError(str(exc)) from exc
     if meta.name != name:
         raise ModelError(f"{path}: metadata is for {meta.name!r}, not {name!r}")
-    want_in, want_out = feature_names(name)
-    if meta.inputs != want_in or meta.outputs != want_out:
-        raise ModelError(
-            f"{path}: features {meta.inputs} → {meta.outputs}, expected {want_in} → {want_out}"
-        )
     return meta
 
 

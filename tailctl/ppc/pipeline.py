@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tailctl.config import Config
+from tailctl.config import N_CHANNELS, Config
 from tailctl.ppc.chain import Chain, FusedChain, SeparateChain, TickOutput
 from tailctl.ppc.linear import LinearMap, LinearMapError
 from tailctl.ppc.models import LoadedNet, ModelError, load_net, models_dir
@@ -85,9 +85,18 @@ def load_models(directory: str | Path, names: tuple[str, ...] = NET_NAMES) -> Mo
     models = Models(directory=Path(directory))
     for name in names:
         try:
-            models.nets[name] = load_net(models.directory, name)
+            net = load_net(models.directory, name)
         except ModelError as exc:
             models.errors[name] = str(exc)
+            continue
+        if net.meta.channels != N_CHANNELS:
+            # The file format takes any channel count; this valve bank has exactly 10.
+            models.errors[name] = (
+                f"{net.path}: {net.meta.channels} pressure channels, the valve bank drives "
+                f"{N_CHANNELS}"
+            )
+        else:
+            models.nets[name] = net
     try:
         models.linear = LinearMap.read(models.directory)
     except LinearMapError as exc:
