@@ -83,8 +83,10 @@ def test_metadata_describes_the_graph_and_the_runtime_accepts_it(exported):
     assert back.onnx["stream_inputs"] == ["x", "h0", "c0"]
     back.check_files(out)
     loaded = load_net(out, "fk")
-    # 12 LSTM units + 3 play operators on each of the 10 pressures.
-    assert loaded.state_shape == (1, 1, 12 + 30)
+    # 12 LSTM units and the linear path's taps − 1 past cell inputs (each the 10 pressures
+    # and a play operator per half-width on each).
+    spec = DEFAULT["fk"]
+    assert loaded.state_shape == (1, 1, 12 + (spec.taps - 1) * 10 * (1 + len(spec.play)))
     assert back.architecture["play"] == list(DEFAULT["fk"].play)
 
 
@@ -141,9 +143,7 @@ def test_play_front_end_is_a_play_operator_carried_in_the_state():
     net = build("fk", unit, np.hstack([unit, unit]), spec)
     # Unit std: a half-width 0.5 band. Up to 2, back to 1.2: the operator stays at 1.7.
     x = torch.tensor([[[0.0], [2.0], [1.2]]])
-    inp, last = net._front(x, torch.zeros(1, 1))
-    assert inp[0, :, 1].tolist() == pytest.approx([0.0, 1.5, 1.5])
-    assert float(last) == pytest.approx(1.5)
+    assert net._cell_inputs(x)[0, :, 1].tolist() == pytest.approx([0.0, 1.5, 1.5])
     # One tick at a time through the state gives the same as the whole sequence.
     state = net.zero_state(1)
     with torch.no_grad():
@@ -154,3 +154,5 @@ def test_play_front_end_is_a_play_operator_carried_in_the_state():
             steps.append(y)
     assert torch.allclose(torch.cat(steps, 1), whole, atol=1e-6)
     assert float(state[0][0, 0, -1]) == pytest.approx(1.5)
+    # What a training stream cut at row i starts from: the state after rows 0..i-1.
+    assert net.play_history(x[0].numpy())[:, 0].tolist() == pytest.approx([0.0, 0.0, 1.5])

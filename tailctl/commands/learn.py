@@ -69,6 +69,27 @@ def _command_line(
 # ---------------------------------------------------------------------------------- record
 
 
+def _twin_overrides(items: Sequence[str]) -> dict[str, float | tuple[float, ...]]:
+    """``KEY=VALUE`` (``KEY=A,B,C`` for a tuple field) words → TwinParams overrides; a bad
+    one is a usage error."""
+    import dataclasses
+
+    from tailctl.sim.params import TwinParams
+
+    fields = {f.name for f in dataclasses.fields(TwinParams)}
+    out: dict[str, float | tuple[float, ...]] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in fields:
+            raise UsageError(f"--twin {item!r}: give KEY=VALUE with KEY a TwinParams field")
+        try:
+            numbers = tuple(float(v) for v in value.split(","))
+        except ValueError:
+            raise UsageError(f"--twin {item!r}: {value!r} is not a number list") from None
+        out[key] = numbers if "," in value else numbers[0]
+    return out
+
+
 def _record(args: argparse.Namespace) -> int:
     from tailctl.learn import acquire, protocol
 
@@ -90,7 +111,12 @@ def _record(args: argparse.Namespace) -> int:
             print(f"\rset {index + 1:2d}/{args.sets} [{bar:<20}] {i}/{n} ticks", end="", flush=True)
 
         if args.sim:
-            params = acquire.twin_params(args.randomise, args.seed, index)
+            try:
+                params = acquire.twin_params(
+                    args.randomise, args.seed, index, args.tail, _twin_overrides(args.twin)
+                )
+            except ValueError as exc:  # TwinParams refuses an inconsistent tail
+                raise UsageError(f"record: {exc}") from None
             path = acquire.record_set_sim(cfg, schedule, out, params, args.seed + index, progress)
         else:
             latency = None if args.mocap_latency is None else args.mocap_latency / 1e3
@@ -290,6 +316,19 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         help="camera latency to declare in each recording's header",
     )
     rec.add_argument(
+        "--tail",
+        type=int,
+        metavar="SEED",
+        help="--sim: one randomised tail drawn with SEED for every set (a held-out tail)",
+    )
+    rec.add_argument(
+        "--twin",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="--sim: set a twin parameter (tailctl.sim.params.TwinParams), repeatable",
+    )
+    rec.add_argument(
         "--no-randomise",
         dest="randomise",
         action="store_false",
@@ -340,7 +379,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     )
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--max-epochs", type=int, default=200)
-    tr.add_argument("--patience", type=int, default=15, help="early-stopping patience")
+    tr.add_argument("--patience", type=int, default=30, help="early-stopping patience")
     tr.add_argument("--max-seconds", type=float, default=150.0, help="time budget per net")
     tr.add_argument("--hidden", type=int, help="override Table I hidden units (all nets)")
     tr.add_argument("--fc1", type=int, help="override Table I FC1 size (all nets)")

@@ -46,11 +46,23 @@ def completed_sets(out: Path, n_sets: int) -> list[int]:
     return [i for i in range(n_sets) if (set_dir(out, i) / "header.json").is_file()]
 
 
-def twin_params(randomise: bool, seed: int, index: int) -> TwinParams:
-    if not randomise:
-        return TwinParams()
-    rng = np.random.default_rng([seed, index, 99])
-    return randomised(TwinParams(), rng, Randomisation())
+def twin_params(
+    randomise: bool,
+    seed: int,
+    index: int,
+    tail: int | None = None,
+    overrides: dict[str, float | tuple[float, ...]] | None = None,
+) -> TwinParams:
+    """The twin of set ``index``: a fresh random tail per set, or with ``tail`` one random
+    tail for every set (a held-out tail, as one lab records its one tail), then
+    ``overrides`` (TwinParams fields, e.g. a high ``hysteresis_scale``)."""
+    if tail is not None:
+        params = randomised(TwinParams(), np.random.default_rng([tail, 1234]), Randomisation())
+    elif randomise:
+        params = randomised(TwinParams(), np.random.default_rng([seed, index, 99]), Randomisation())
+    else:
+        params = TwinParams()
+    return dataclasses.replace(params, **(overrides or {}))
 
 
 def record_set_sim(

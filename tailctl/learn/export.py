@@ -140,9 +140,6 @@ def export(
     out.mkdir(parents=True, exist_ok=True)
     net.eval()
     stream, sequence = out / f"{name}.onnx", out / f"{name}.seq.onnx"
-    _export(net, stream, 1)
-    _export(net, sequence, None)
-    verify(net, stream, sequence, x_check)
     channels = net.n_in if name == "fk" else net.n_out
     std_in, std_out = md.feature_names(name, channels)
     ins, outs = _io_names(net.spec.cell)
@@ -158,6 +155,7 @@ def export(
             "dropout": net.spec.dropout,
             "layers": 1,
             "play": list(net.spec.play),
+            "taps": net.spec.taps,
         },
         inputs=std_in,
         outputs=std_out,
@@ -167,7 +165,7 @@ def export(
             "opset": OPSET,
             "stream_inputs": ins,
             "stream_outputs": outs,
-            "sha256": {p.name: md.sha256_file(p) for p in (stream, sequence)},
+            "sha256": {},
         },
         state={"initial": "zeros", "shape": [1, 1, net.state_size]},
         normalisation={
@@ -189,6 +187,11 @@ def export(
         torch_version=torch.__version__,
         baseline=baseline or {},
     )
+    # Checked before any file is written: a failing export leaves no half-made model.
     meta.validate(str(out / f"{name}.json"))
+    _export(net, stream, 1)
+    _export(net, sequence, None)
+    verify(net, stream, sequence, x_check)
+    meta.onnx["sha256"] = {p.name: md.sha256_file(p) for p in (stream, sequence)}
     meta.write(out)
     return meta

@@ -16,7 +16,8 @@ ONNX graphs (opset in ``onnx.opset``), all float32, batch 1:
 
 * streaming, LSTM: inputs ``x[1,1,F]``, ``h0[1,1,S]``, ``c0[1,1,S]`` → outputs ``y[1,1,O]``,
   ``h1[1,1,S]``, ``c1[1,1,S]``; feed ``h1``/``c1`` back as the next tick's ``h0``/``c0``.
-  S = H + P (``state.shape``): the cell's H plus the play front end's P, opaque to a runtime.
+  S = H + M (``state.shape``): the cell's H and the front end's memory M (see architecture),
+  opaque to a runtime.
 * streaming, GRU: inputs ``x``, ``h0`` → outputs ``y``, ``h1`` (no cell state).
 * sequence: the same names, but ``x[1,T,F]`` and ``y[1,T,O]`` with T dynamic; ``h1``/``c1``
   are the state after the last step, so a sequence run can be continued by streaming.
@@ -31,9 +32,13 @@ JSON keys (``format == "tailctl-model/1"``)::
     name            "fk" | "ik" | "ikp" | "pcomp" | "ik_gru"
     role            what the net maps, one line of prose
     architecture    {"cell": "lstm"|"gru", "hidden": H, "fc1": N, "dropout": 0.5, "layers": 1,
-                     "play": [r…]}: play-operator half-widths (input-std units) of the
-                    Prandtl–Ishlinskii front end, [] for none; with K of them on F inputs
-                    the front end keeps P = K·F outputs as state (`tailctl.learn.nets`)
+                     "play": [r…], "taps": D}: play-operator half-widths (input-std units)
+                    of the Prandtl–Ishlinskii front end, [] for none; with K of them on F
+                    inputs the front end keeps its P = K·F outputs as state; D > 0: a
+                    linear path, a causal FIR of D ticks on the cell's F + P inputs added
+                    to the output, keeping the last D − 1 of them (M = (D − 1)·(F + P)
+                    numbers, the play outputs among them) as state; 0 for none, then
+                    M = P (`tailctl.learn.nets`)
     inputs          list of feature names in order, length F, e.g. FK ["p0_kpa", …, "p9_kpa"]
                     (kPa abs, channel k), IK/IKP ["y_mm", "z_mm"], P-comp ["ey_mm", "ez_mm"]
                     (target minus FK estimate)
@@ -44,7 +49,7 @@ JSON keys (``format == "tailctl-model/1"``)::
     onnx            {"stream": "<name>.onnx", "sequence": "<name>.seq.onnx", "opset": int,
                      "stream_inputs": ["x","h0","c0"], "stream_outputs": ["y","h1","c1"],
                      "sha256": {"<file>": hex digest}}   (GRU: no c0/c1)
-    state           {"initial": "zeros", "shape": [1, 1, H + P]}
+    state           {"initial": "zeros", "shape": [1, 1, H + M]}
     normalisation   {"in_graph": true, "input_mean": [F], "input_std": [F],
                      "output_mean": [O], "output_std": [O]}
     sample_period_s 0.02 (one tick; the net was trained at this rate)
@@ -155,8 +160,11 @@ class ModelMetadata:
 
     @property
     def state_size(self) -> int:
-        """H + P: the cell's state plus the play front end's outputs."""
-        return self.hidden + len(self.architecture.get("play", [])) * len(self.inputs)
+        """H + M: the cell's state and the front end's memory (see architecture)."""
+        n_play = len(self.inputs) * len(self.architecture.get("play", []))
+        taps = int(self.architecture.get("taps", 0))
+        memory = (taps - 1) * (len(self.inputs) + n_play) if taps else n_play
+        return self.hidden + memory
 
     @property
     def channels(self) -> int:

@@ -11,18 +11,19 @@ training std) on every normalised input, ``z_t = max(x_t − r, min(x_t + r, z_{
 to the recurrent cell beside the input. A play operator is the building block of the classic
 hysteresis model of pneumatic actuators (and its inverse is one too), so the cell is handed
 the rate-independent memory it would otherwise have to learn. The play outputs are state: they
-ride in the last P entries of ``h`` (``c`` carries zeros there), so the exported graph keeps the
+ride in the last P entries of ``h`` (``c`` carries a copy), so the exported graph keeps the
 streaming form ``x, h0, c0 → y, h1, c1`` with a state of H + P; the metadata says both.
 """
 
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 Tensor = torch.Tensor
 
@@ -37,6 +38,7 @@ class NetSpec:
     cell: str = "lstm"
     dropout: float = 0.5
     play: tuple[float, ...] = ()  # play-operator half-widths, input-std units; () = none
+    taps: int = 0  # linear path: a causal FIR of this many ticks on the cell's inputs; 0 = none
 
 
 #: IK rate measured on the twin: Table I's 0.015 left the IK LSTM in a state whose pressures
@@ -52,14 +54,22 @@ TABLE_I = {
     "pcomp": NetSpec(128, 64, 0.02),
 }
 
-#: Play half-widths of the default front end: 0.1–0.5 input std (≈ 2–10 kPa of pressure).
-PLAY_STD = (0.1, 0.25, 0.5)
+#: Play half-widths of the default FK front end, in input std: an octave apart from 0.1 to
+#: 1.6 (≈ 1–16 kPa on the twin), so tails with narrow or wide hysteresis bands are covered.
+PLAY_STD = (0.1, 0.2, 0.4, 0.8, 1.6)
 
-#: The default (measured best, issue 11): Table I sizes, a play front end on the recorded
-#: nets, Adam 0.003 and no dropout (dropout 0.5 and rate 0.015 learn a smoothed average).
+#: The default (measured best, issue 11; models/README.md). FK: the play front end feeding
+#: both a linear path (a 32-tick FIR on pressures and play outputs: a linear
+#: Prandtl–Ishlinskii model with dynamics, started at its ridge solution) and a narrow LSTM
+#: (64/64) that learns what is left, Adam 0.003, no dropout. Measured on held-out tails
+#: with hysteresis ×2.2 and ×2.5, as test RMSE over the FIR's (Y/Z): Table I's LSTM
+#: 0.83/0.77, with the play front end 0.66–0.73, with the linear path too 0.16–0.18.
+#: The IK family and P-comp keep
+#: Table I: neither the front end nor the linear path moved IK off its FIR (a 2-D tip leaves
+#: most of 10 pressures unobservable).
 DEFAULT = {
-    name: replace(spec, lr=0.003, dropout=0.0, play=PLAY_STD if name != "pcomp" else ())
-    for name, spec in TABLE_I.items()
+    **TABLE_I,
+    "fk": NetSpec(64, 64, 0.003, dropout=0.0, play=PLAY_STD, taps=32),
 }
 
 #: Named configurations for ``tailctl train --config``.
@@ -97,11 +107,16 @@ class SeqNet(nn.Module):
         n_in, n_out = len(x_mean), len(y_mean)
         self.spec = spec
         self.n_play = len(spec.play) * n_in
+        n_feat = n_in + self.n_play
+        # The linear path keeps the last taps − 1 ticks of cell inputs as state.
+        self.n_line = (spec.taps - 1) * n_feat if spec.taps else 0
         rnn = nn.LSTM if spec.cell == "lstm" else nn.GRU
-        self.rnn = rnn(n_in + self.n_play, spec.hidden, batch_first=True)
+        self.rnn = rnn(n_feat, spec.hidden, batch_first=True)
         self.fc1 = nn.Linear(spec.hidden, spec.fc1)
         self.drop = nn.Dropout(spec.dropout)
         self.fc2 = nn.Linear(spec.fc1, n_out)
+        # Over the window [x_{t−D+1} … x_t] flattened oldest first: one MatMul per tick.
+        self.linear = nn.Linear(spec.taps * n_feat, n_out) if spec.taps else None
         for name, v in (("x_mean", x_mean), ("x_std", x_std), ("y_mean", y_mean), ("y_std", y_std)):
             self.register_buffer(name, torch.as_tensor(np.asarray(v), dtype=torch.float32))
         # Threshold k of input j at k·F + j, the layout of ``x.repeat(…, K)``.
@@ -117,41 +132,132 @@ class SeqNet(nn.Module):
         return int(self.y_mean.numel())
 
     @property
+    def n_memory(self) -> int:
+        """Front-end state: the linear path's last taps − 1 cell inputs, else the play outputs.
+        (The newest cell input ends with the play outputs, so the history holds them.)"""
+        return self.n_line if self.linear is not None else self.n_play
+
+    @property
     def state_size(self) -> int:
-        """H + P: the recurrent state and the play operators' outputs."""
-        return self.spec.hidden + self.n_play
+        return self.spec.hidden + self.n_memory
+
+    @property
+    def warmup(self) -> int:
+        """Ticks after a mid-set stream start before the linear path's history is real."""
+        return max(self.spec.taps - 1, 0)
 
     def zero_state(self, batch: int) -> tuple[Tensor, ...]:
         h = torch.zeros(1, batch, self.state_size)
         return (h, torch.zeros_like(h)) if self.spec.cell == "lstm" else (h,)
 
-    def _front(self, xn: Tensor, z: Tensor) -> tuple[Tensor, Tensor]:
-        """(cell input [B, T, F + P], last play outputs [B, P])."""
+    def start_state(self, play: Tensor) -> tuple[Tensor, ...]:
+        """Zero cell state and history with the play operators at ``play`` [B, P]."""
+        state = self.zero_state(play.shape[0])
+        if self.n_play:
+            state[0][0, :, -self.n_play :] = play
+        return state
+
+    @torch.no_grad()
+    def fit_linear(self, seqs: list[tuple[np.ndarray, np.ndarray]], alpha: float = 1e-3) -> None:
+        """Start the linear path at the ridge solution on the cell's inputs (the play front
+        end's outputs included: a linear Prandtl–Ishlinskii model with dynamics) and the
+        recurrent path at zero output, so training refines a model that already fits.
+        Each sequence runs from the zero state, as the net will."""
+        assert self.linear is not None
+        taps = self.spec.taps
+        n_feat = self.n_in + self.n_play
+        gram = torch.zeros(n_feat * taps + 1, n_feat * taps + 1, dtype=torch.float64)
+        cross = torch.zeros(n_feat * taps + 1, self.n_out, dtype=torch.float64)
+        count = 0
+        for x, y in seqs:
+            xn = self.normalise_x(torch.as_tensor(x, dtype=torch.float32)[None])
+            inp = self._cell_inputs(xn)
+            ext = torch.cat([torch.zeros(1, taps - 1, n_feat), inp], 1)[0].double()
+            # Row t: the window oldest first, tick-major — the layout of the linear weight.
+            a = ext.unfold(0, taps, 1).transpose(1, 2).reshape(len(x), -1)
+            a = torch.cat([a, torch.ones(len(x), 1, dtype=torch.float64)], 1)
+            yn = self.normalise_y(torch.as_tensor(y, dtype=torch.float32)).double()
+            gram += a.T @ a
+            cross += a.T @ yn
+            count += len(x)
+        reg = alpha * count * torch.eye(len(gram), dtype=torch.float64)
+        reg[-1, -1] = 0.0
+        w = torch.linalg.solve(gram + reg, cross)
+        self.linear.weight.copy_(w[:-1].T.float())
+        self.linear.bias.copy_(w[-1].float())
+        self.fc2.weight.zero_()
+        self.fc2.bias.zero_()
+
+    def _cell_inputs(self, xn: Tensor) -> Tensor:
+        """Cell inputs [1, T, F + P] of one normalised sequence [1, T, F] from the zero state."""
         if self.n_play == 0:
-            return xn, z
-        xr = xn.repeat(1, 1, len(self.spec.play))
-        if xn.shape[1] == 1:  # one tick (the streaming graph): no loop
-            last = torch.maximum(xr[:, 0] - self.play_r, torch.minimum(xr[:, 0] + self.play_r, z))
-            zs = last[:, None]
-        else:
-            zs, last = play_sequence(xr, self.play_r, z)
-        return torch.cat([xn, zs], dim=2), last
+            return xn
+        start = torch.zeros(1, self.n_play)
+        zs, _ = play_sequence(xn.repeat(1, 1, len(self.spec.play)), self.play_r, start)
+        return torch.cat([xn, zs], 2)
+
+    @torch.no_grad()
+    def play_history(self, x: np.ndarray) -> np.ndarray:
+        """[n, P]: row i is the play operators' state tick i of x [n, F] starts from, having
+        run from the zero state at row 0 (what a stream cut at row i inherits)."""
+        xn = self.normalise_x(torch.as_tensor(x, dtype=torch.float32)[None])
+        zs = self._cell_inputs(xn)[0, :, self.n_in :]
+        return torch.cat([torch.zeros(1, self.n_play), zs[:-1]], 0).double().numpy()
 
     def forward_normalised(
         self, xn: Tensor, state: tuple[Tensor, ...]
     ) -> tuple[Tensor, tuple[Tensor, ...]]:
-        """Normalised in, normalised out: what the training loss sees."""
-        hidden = self.spec.hidden
-        h0 = state[0][..., :hidden]
-        inp, play = self._front(xn, state[0][0, :, hidden:])
+        """Normalised in, normalised out: what the training loss sees.
+
+        The state is [cell | memory]; with one tick (the streaming graph) everything stays in
+        [B, 1, ·] so the exported graph is a short chain of ops, no loop.
+        """
+        hidden, n_play = self.spec.hidden, self.n_play
+        steps, batch = xn.shape[1], xn.shape[0]
+        h0, memory = state[0], None
+        if self.n_memory:
+            h0, memory = torch.split(state[0], [hidden, self.n_memory], dim=2)
+        if memory is None or n_play == 0:
+            inp = xn
+        elif steps == 1:
+            z0 = memory[..., memory.shape[2] - n_play :].reshape(batch, 1, n_play)
+            xr = torch.cat([xn] * len(self.spec.play), 2)
+            z = torch.maximum(xr - self.play_r, torch.minimum(xr + self.play_r, z0))
+            inp = torch.cat([xn, z], 2)
+        else:
+            z0 = memory[0, :, memory.shape[2] - n_play :]
+            zs, _ = play_sequence(xn.repeat(1, 1, len(self.spec.play)), self.play_r, z0)
+            inp = torch.cat([xn, zs], 2)
         if self.spec.cell == "lstm":
             out, (h, c) = self.rnn(inp, (h0, state[1][..., :hidden]))
-            pad = torch.zeros_like(play)[None]
-            new_state: tuple[Tensor, ...] = (torch.cat([h, play[None]], 2), torch.cat([c, pad], 2))
         else:
             out, h = self.rnn(inp, h0)
-            new_state = (torch.cat([h, play[None]], 2),)
-        return self.fc2(self.drop(self.fc1(out))), new_state
+        y = self.fc2(self.drop(self.fc1(out)))
+        if memory is None:  # the paper's net: the state is the cell's alone
+            return y, ((h, c) if self.spec.cell == "lstm" else (h,))
+        if self.linear is not None:
+            y_lin, memory = self._linear_path(inp, memory)
+            y = y + y_lin
+        else:
+            memory = inp[:, -1:, inp.shape[2] - n_play :].reshape(1, batch, n_play)
+        # c carries the same memory as h (read from h only): one Concat, no zeros to make.
+        if self.spec.cell == "lstm":
+            return y, (torch.cat([h, memory], 2), torch.cat([c, memory], 2))
+        return y, (torch.cat([h, memory], 2),)
+
+    def _linear_path(self, inp: Tensor, line: Tensor) -> tuple[Tensor, Tensor]:
+        """(FIR output [B, T, O], new history [1, B, L]) from cell inputs [B, T, G] and the
+        history [1, B, L] of the last taps − 1 of them, oldest first."""
+        assert self.linear is not None
+        batch, steps, n_feat = inp.shape
+        if steps == 1:  # one tick (the streaming graph): a window, one MatMul
+            window = torch.cat([line.reshape(batch, 1, self.n_line), inp], 2)
+            new = window[..., n_feat:].reshape(1, batch, self.n_line)
+            return self.linear(window), new
+        ext = torch.cat([line.reshape(batch, -1, n_feat), inp], 1)
+        kernel = self.linear.weight.reshape(self.n_out, self.spec.taps, n_feat).transpose(1, 2)
+        y = F.conv1d(ext.transpose(1, 2), kernel, self.linear.bias).transpose(1, 2)
+        return y, ext[:, 1 - self.spec.taps :].reshape(1, batch, self.n_line)
 
     def normalise_x(self, x: Tensor) -> Tensor:
         return (x - self.x_mean) / self.x_std

@@ -146,7 +146,9 @@ def train_recorded(
     train_pairs = [dsmod.pairs(name, ds.sets[i]) for i in ds.train]
     test_pairs = [dsmod.pairs(name, ds.sets[i]) for i in ds.test]
     parts = [dsmod.split_validation(x, y, VAL_FRACTION) for x, y in train_pairs]
-    fit_pairs, val_pairs = [p[0] for p in parts], [p[1] for p in parts]
+    fit_pairs = [p[0] for p in parts]
+    # Validation: each set's last part, run as the continuation of the whole set.
+    val_from = [len(p[0][0]) for p in parts]
     torch.manual_seed(cfg.seed)
     net = build(
         name,
@@ -154,7 +156,7 @@ def train_recorded(
         np.concatenate([y for _, y in fit_pairs]),
         spec or DEFAULT[name],
     )
-    hist = fit(net, fit_pairs, val_pairs, cfg, log, label=name)
+    hist = fit(net, fit_pairs, train_pairs, cfg, log, label=name, val_from=val_from)
     test_sets = [rmse_dict(name, stream_rmse(net, x, y)) for x, y in test_pairs]
     info = {
         "name": name,

@@ -23,20 +23,25 @@ from tailctl.learn.nets import SeqNet
 
 Pair = tuple[np.ndarray, np.ndarray]
 Log = Callable[[str], None]
+LINEAR_LR_FACTOR = 0.01
 
 
 @dataclass(frozen=True)
 class TrainConfig:
+    """Training streams start from the play state their set's history built
+    (`SeqNet.play_history`); patience is long enough for the slow plateaus of long streams."""
+
     max_epochs: int = 200
-    patience: int = 15
-    lr_patience: int = 5
-    stream_ticks: int = 400
+    patience: int = 30
+    lr_patience: int = 10
+    stream_ticks: int = 1000
     window_ticks: int = 50
     batch: int = 16
     clip: float = 1.0
     max_seconds: float = 240.0
     seed: int = 0
     lr: float | None = None  # None: the net's Table I rate
+    input_noise: float = 0.0  # std of Gaussian noise on the normalised inputs in training
 
 
 @dataclass
@@ -76,13 +81,15 @@ def _tensor(a: np.ndarray) -> torch.Tensor:
 
 
 @torch.no_grad()
-def stream_mse(net: SeqNet, seqs: Sequence[Pair]) -> float:
-    """Normalised MSE over whole sequences run from the zero state (the streaming mode)."""
+def stream_mse(net: SeqNet, seqs: Sequence[Pair], scored_from: Sequence[int] = ()) -> float:
+    """Normalised MSE over whole sequences run from the zero state (the streaming mode),
+    sequence i scored from row ``scored_from[i]`` on (0 when not given)."""
     net.eval()
     total, count = 0.0, 0
-    for x, y in seqs:
+    for i, (x, y) in enumerate(seqs):
+        first = scored_from[i] if scored_from else 0
         yn, _ = net.forward_normalised(net.normalise_x(_tensor(x)[None]), net.zero_state(1))
-        err = yn[0] - net.normalise_y(_tensor(y))
+        err = yn[0, first:] - net.normalise_y(_tensor(y[first:]))
         total += float((err**2).sum())
         count += err.numel()
     return total / max(count, 1)
@@ -102,34 +109,58 @@ def fit(
     cfg: TrainConfig,
     log: Log = print,
     label: str = "",
+    val_from: Sequence[int] = (),
 ) -> History:
+    """Train ``net`` on ``train``; validate on ``val`` (each scored from ``val_from[i]``, so a
+    validation part can run as the continuation of its set, as the daemon would see it)."""
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr or net.spec.lr)
+    lr = cfg.lr or net.spec.lr
+    linear = list(net.linear.parameters()) if net.linear is not None else []
+    rest = [p for p in net.parameters() if all(p is not q for q in linear)]
+    # The linear path starts at its ridge solution; at the cell's rate its 10³ weights
+    # would leave it in a few steps (measured: validation 0.02 → 0.6 after one epoch).
+    groups = [{"params": rest}, {"params": linear, "lr": lr * LINEAR_LR_FACTOR}]
+    opt = torch.optim.Adam([g for g in groups if g["params"]], lr=lr)
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=cfg.lr_patience)
     hist = History()
+    if net.linear is not None:
+        net.fit_linear(list(train))
+        # The ridge start is a candidate too: training must beat it to replace it.
+        hist.best_val = stream_mse(net, val, val_from)
     best_state = {k: v.clone() for k, v in net.state_dict().items()}
     t_start = time.monotonic()
+    # Each row carries the play state it starts from, so a stream cut anywhere inherits the
+    # hysteresis its set's history built (the cell state still starts at zero).
+    rows = [(np.concatenate([x, net.play_history(x)], axis=1), y) for x, y in train]
     for epoch in range(1, cfg.max_epochs + 1):
         net.train()
-        xs, ys = _streams(train, cfg.stream_ticks, rng)
+        xs, ys = _streams(rows, cfg.stream_ticks, rng)
         order = rng.permutation(len(xs))
         losses = []
         for b in range(0, len(order), cfg.batch):
             idx = order[b : b + cfg.batch]
-            xb = net.normalise_x(_tensor(xs[idx]))
+            xp = _tensor(xs[idx])
+            xb = net.normalise_x(xp[..., : net.n_in])
+            if cfg.input_noise:
+                xb = xb + cfg.input_noise * torch.randn_like(xb)
             yb = net.normalise_y(_tensor(ys[idx]))
-            state = net.zero_state(len(idx))
+            state = net.start_state(xp[:, 0, net.n_in :])
             for w in range(0, xb.shape[1], cfg.window_ticks):
                 pred, state = net.forward_normalised(xb[:, w : w + cfg.window_ticks], state)
                 state = tuple(s.detach() for s in state)
-                loss = torch.mean((pred - yb[:, w : w + cfg.window_ticks]) ** 2)
+                # A stream cut mid-set: no loss until the linear path's history is real.
+                skip = max(net.warmup - w, 0)
+                if skip >= pred.shape[1]:
+                    continue
+                err = pred[:, skip:] - yb[:, w + skip : w + cfg.window_ticks]
+                loss = torch.mean(err**2)
                 opt.zero_grad()
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.clip)
                 opt.step()
                 losses.append(loss.item())
-        val_mse = stream_mse(net, val)
+        val_mse = stream_mse(net, val, val_from)
         sched.step(val_mse)
         hist.epochs = epoch
         hist.train.append(float(np.mean(losses)))
