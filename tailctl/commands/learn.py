@@ -8,10 +8,11 @@ only); ``record`` and ``dataset`` need numpy and the twin.
 from __future__ import annotations
 
 import argparse
+import functools
 import shlex
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -26,6 +27,26 @@ NET_CHOICES = ("fk", "ik", "ikp", "pcomp", "gru", "all")
 
 def _say(msg: str) -> None:
     print(msg, flush=True)
+
+
+Handler = Callable[[argparse.Namespace], int]
+
+
+def _one_line_errors(handler: Handler) -> Handler:
+    """Bad data, a missing checkpoint or an inconsistent model: one line, not a traceback."""
+
+    @functools.wraps(handler)
+    def run(args: argparse.Namespace) -> int:
+        from tailctl.learn.dataset import DatasetError
+        from tailctl.ppc.metadata import MetadataError
+
+        try:
+            return handler(args)
+        except (DatasetError, MetadataError, FileNotFoundError) as exc:
+            print(f"tailctl: {args.verb}: {exc}", file=sys.stderr)
+            return EXIT_FAULT
+
+    return run
 
 
 def _command_line(
@@ -46,6 +67,27 @@ def _command_line(
 
 
 # ---------------------------------------------------------------------------------- record
+
+
+def _twin_overrides(items: Sequence[str]) -> dict[str, float | tuple[float, ...]]:
+    """``KEY=VALUE`` (``KEY=A,B,C`` for a tuple field) words → TwinParams overrides; a bad
+    one is a usage error."""
+    import dataclasses
+
+    from tailctl.sim.params import TwinParams
+
+    fields = {f.name for f in dataclasses.fields(TwinParams)}
+    out: dict[str, float | tuple[float, ...]] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in fields:
+            raise UsageError(f"--twin {item!r}: give KEY=VALUE with KEY a TwinParams field")
+        try:
+            numbers = tuple(float(v) for v in value.split(","))
+        except ValueError:
+            raise UsageError(f"--twin {item!r}: {value!r} is not a number list") from None
+        out[key] = numbers if "," in value else numbers[0]
+    return out
 
 
 def _record(args: argparse.Namespace) -> int:
@@ -69,7 +111,12 @@ def _record(args: argparse.Namespace) -> int:
             print(f"\rset {index + 1:2d}/{args.sets} [{bar:<20}] {i}/{n} ticks", end="", flush=True)
 
         if args.sim:
-            params = acquire.twin_params(args.randomise, args.seed, index)
+            try:
+                params = acquire.twin_params(
+                    args.randomise, args.seed, index, args.tail, _twin_overrides(args.twin)
+                )
+            except ValueError as exc:  # TwinParams refuses an inconsistent tail
+                raise UsageError(f"record: {exc}") from None
             path = acquire.record_set_sim(cfg, schedule, out, params, args.seed + index, progress)
         else:
             latency = None if args.mocap_latency is None else args.mocap_latency / 1e3
@@ -89,6 +136,7 @@ def _record(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------------------------- dataset
 
 
+@_one_line_errors
 def _dataset_build(args: argparse.Namespace) -> int:
     from tailctl.learn import dataset as dsmod
 
@@ -133,8 +181,8 @@ def _dataset_build(args: argparse.Namespace) -> int:
         f", test {info['test']}"
     )
     _say(
-        f"dataset: mocap latency removed (ms) {info['latency_ms']}; pressure->motion lag by "
-        f"cross-correlation (ms) {info['xcorr_lag_ms']}"
+        f"dataset: camera latency removed (ms) {info['latency_ms']}; pressure->motion lag by "
+        f"cross-correlation (ms, kept: the tail's own response) {info['xcorr_lag_ms']}"
     )
     _say(f"dataset: {path} ({info['fingerprint']})")
     return EXIT_OK
@@ -157,9 +205,9 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
 def _spec(args: argparse.Namespace, name: str) -> NetSpec:
     import dataclasses
 
-    from tailctl.learn.nets import TABLE_I
+    from tailctl.learn.nets import CONFIGS
 
-    spec = TABLE_I[name]
+    spec = CONFIGS[args.recipe][name]
     if args.hidden:
         spec = dataclasses.replace(spec, hidden=args.hidden)
     if args.fc1:
@@ -171,6 +219,7 @@ TRAIN_OPTIONS = (
     ("--data", "data"),
     ("--run", "run"),
     ("--models", "models"),
+    ("--recipe", "recipe"),
     ("--seed", "seed"),
     ("--max-epochs", "max_epochs"),
     ("--patience", "patience"),
@@ -183,6 +232,7 @@ TRAIN_OPTIONS = (
 )
 
 
+@_one_line_errors
 def _train(args: argparse.Namespace) -> int:
     import torch
 
@@ -222,6 +272,7 @@ def _train(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+@_one_line_errors
 def _export(args: argparse.Namespace) -> int:
     import torch
 
@@ -265,6 +316,19 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         help="camera latency to declare in each recording's header",
     )
     rec.add_argument(
+        "--tail",
+        type=int,
+        metavar="SEED",
+        help="--sim: one randomised tail drawn with SEED for every set (a held-out tail)",
+    )
+    rec.add_argument(
+        "--twin",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="--sim: set a twin parameter (tailctl.sim.params.TwinParams), repeatable",
+    )
+    rec.add_argument(
         "--no-randomise",
         dest="randomise",
         action="store_false",
@@ -288,9 +352,10 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     build.add_argument(
         "--mocap-latency",
         default="auto",
-        help="mocap latency to remove: ms, 'header' (declared by the mocap "
-        "source), 'xcorr' (cross-correlation: camera latency + the tail's "
-        "response lag), 'auto' (header if declared, else xcorr; default)",
+        help="camera latency to remove: ms (declared or measured in a calibration), "
+        "'header' (declared by the mocap source), 'auto' (header if declared, else none; "
+        "default). The pressure->motion lag is printed, never removed (it is mostly the "
+        "tail's own response)",
     )
     build.add_argument("--source", default="", help="free text stored in the data set")
     build.add_argument("--csv", action="store_true", help="sources are CSV files")
@@ -307,9 +372,16 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     tr.add_argument("--data", required=True, help="data set from `tailctl dataset build`")
     tr.add_argument("--run", default="runs/latest", help="folder for checkpoints and report")
     tr.add_argument("--models", help="train all: export here (default RUN/models)")
+    tr.add_argument(
+        "--recipe",
+        choices=("default", "table1"),
+        default="default",
+        help="net configuration: 'default' (play front end, Adam 0.003, no dropout: the "
+        "measured best) or 'table1' (the paper's Table I, for comparison)",
+    )
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--max-epochs", type=int, default=200)
-    tr.add_argument("--patience", type=int, default=15, help="early-stopping patience")
+    tr.add_argument("--patience", type=int, default=30, help="early-stopping patience")
     tr.add_argument("--max-seconds", type=float, default=150.0, help="time budget per net")
     tr.add_argument("--hidden", type=int, help="override Table I hidden units (all nets)")
     tr.add_argument("--fc1", type=int, help="override Table I FC1 size (all nets)")
