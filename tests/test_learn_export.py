@@ -13,6 +13,7 @@ from tailctl.learn import export as ex
 from tailctl.learn.metadata import MetadataError, ModelMetadata
 from tailctl.learn.nets import DEFAULT, TABLE_I, build
 from tailctl.learn.train import TrainConfig, fit
+from tailctl.ppc.lean import lean_net
 from tailctl.ppc.models import load_net
 
 torch.set_num_threads(1)
@@ -132,6 +133,8 @@ def test_gru_exports_with_hidden_state_only(tmp_path):
     assert meta.onnx["stream_inputs"] == ["x", "h0"]
     sess = ex._session(tmp_path / "ik_gru.onnx")
     assert [i.name for i in sess.get_inputs()] == ["x", "h0"]
+    # The paper's net keeps the exact graph the runtime folds for the fused PPC tick.
+    assert lean_net(load_net(tmp_path, "ik_gru")) is not None
     a = ex.run_stream(sess, tip[:40], 6)
     b = ex.run_sequence(ex._session(tmp_path / "ik_gru.seq.onnx"), tip[:40], 6)
     assert np.max(np.abs(a - b)) <= 1e-4

@@ -380,7 +380,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--max-epochs", type=int, default=200)
     tr.add_argument("--patience", type=int, default=30, help="early-stopping patience")
-    tr.add_argument("--max-seconds", type=float, default=150.0, help="time budget per net")
+    tr.add_argument("--max-seconds", type=float, default=120.0, help="time budget per net")
     tr.add_argument("--hidden", type=int, help="override Table I hidden units (all nets)")
     tr.add_argument("--fc1", type=int, help="override Table I FC1 size (all nets)")
     tr.add_argument("--trajectories", type=int, default=200, help="P-comp trajectories")

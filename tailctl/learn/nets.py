@@ -77,10 +77,14 @@ CONFIGS = {"default": DEFAULT, "table1": TABLE_I}
 
 
 def _play_sequence(x: Tensor, r: Tensor, z: Tensor) -> tuple[Tensor, Tensor]:
-    """Play operators over x [B, T, P] from z [B, P]: (outputs [B, T, P], last [B, P])."""
+    """Play operators over x [B, T, P] from z [B, P]: (outputs [B, T, P], last [B, P]).
+
+    ``unbind``, not ``x[:, t]``: the backward of T slices would build T full-size zero
+    gradients (measured: 30 s instead of 0.3 s for 100 × 960 ticks of ΔP optimisation).
+    """
     outs: list[Tensor] = []
-    for t in range(x.shape[1]):
-        z = torch.maximum(x[:, t] - r, torch.minimum(x[:, t] + r, z))
+    for xt in x.unbind(1):
+        z = torch.maximum(xt - r, torch.minimum(xt + r, z))
         outs.append(z)
     return torch.stack(outs, 1), z
 
@@ -227,9 +231,12 @@ class SeqNet(nn.Module):
         else:
             z0 = memory[0, :, memory.shape[2] - n_play :]
             zs, _ = play_sequence(xn.repeat(1, 1, len(self.spec.play)), self.play_r, z0)
-            inp = torch.cat([xn, zs], 2)
+            # The exporter's Loop output has no known rank: state it for the Concat.
+            inp = torch.cat([xn, zs.reshape(batch, steps, n_play)], 2)
         if self.spec.cell == "lstm":
-            out, (h, c) = self.rnn(inp, (h0, state[1][..., :hidden]))
+            # The paper's net must export as before (no Slice): `tailctl.ppc.lean` folds it.
+            c0 = state[1] if memory is None else state[1][..., :hidden]
+            out, (h, c) = self.rnn(inp, (h0, c0))
         else:
             out, h = self.rnn(inp, h0)
         y = self.fc2(self.drop(self.fc1(out)))

@@ -128,6 +128,7 @@ def fit(
         net.fit_linear(list(train))
         # The ridge start is a candidate too: training must beat it to replace it.
         hist.best_val = stream_mse(net, val, val_from)
+        log(f"{label} epoch   0  linear path at its ridge solution  val {hist.best_val:.4f}")
     best_state = {k: v.clone() for k, v in net.state_dict().items()}
     t_start = time.monotonic()
     # Each row carries the play state it starts from, so a stream cut anywhere inherits the
