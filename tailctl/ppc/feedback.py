@@ -53,7 +53,7 @@ class FeedbackTuning:
     process: float = 3e-6  # random-walk variance of each parameter per tick
     noise: float = 1e-4  # measurement variance, in (mm / 100)²
     prior: float = 1e-2  # initial parameter variance
-    leak: float = 1e-4  # pull towards the identity per tick
+    leak: float = 1e-3  # pull towards the identity per tick
     handover: float = 0.02  # smoothing of mocap − estimate per observed tick
     workspace_mm: float = 120.0  # mocap frames outside this radius are dropped
 
