@@ -231,3 +231,10 @@ def test_eval_closed_loop_with_feedback_beats_open_loop_on_a_held_out_tail(cfg: 
     assert all(r["tail"] == "held-out" for r in rows.values())
     assert rows["estimate"]["nrmse_pct"] < 0.9 * rows["off"]["nrmse_pct"]
     assert rows["mocap"]["nrmse_pct"] < 0.6 * rows["off"]["nrmse_pct"]
+
+
+def test_the_config_offers_exactly_the_settings_the_feedback_knows() -> None:
+    from tailctl.ppc.feedback import SETTINGS
+
+    (field,) = [f for f in dataclasses.fields(Config().ppc) if f.name == "feedback"]
+    assert tuple(field.metadata["choices"]) == SETTINGS

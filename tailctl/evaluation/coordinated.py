@@ -36,6 +36,7 @@ from tailctl.config import Config
 from tailctl.evaluation import scoring
 from tailctl.evaluation.evaluate import Case, _pipeline, plan
 from tailctl.net.protocol import Command, Kind, encode_command, encode_samples
+from tailctl.ppc.feedback import SOURCES
 from tailctl.ppc.pipeline import Models
 from tailctl.sim.base import MOTIONS, MovingBase, Sway, TorsoMotion, still
 
@@ -47,7 +48,7 @@ PAPER_RATE_DEG_S = 2.6
 RATES = (PAPER_RATE_DEG_S, 4 * PAPER_RATE_DEG_S, 8 * PAPER_RATE_DEG_S)
 CYCLES = 3
 SETTLE_S = 3.0  # at rest first: the tail reaches q0, the nets and the feedback warm up
-FEEDBACK = ("off", "estimate", "mocap")
+FEEDBACK = SOURCES
 BASE_PITCHES = (-15.0, 0.0, 15.0)
 BASE_CASE = Case("circle", 75.0, 3)
 ROBOT = ("10.0.0.2", 47_000)

@@ -22,6 +22,7 @@ import numpy as np
 
 from tailctl.config import Config, with_backend
 from tailctl.evaluation import evaluate, scoring
+from tailctl.ppc.feedback import SOURCES
 from tailctl.ppc.pipeline import feedback_from_config, open_pipeline
 
 SHAPES = ("circle", "hexagon", "square")
@@ -201,7 +202,7 @@ def _score(
     tip = np.array([s.tip for s in part])
     est = np.array([s.estimate for s in part])
     # What was in effect for most of the scored part (mocap can start late or drop out).
-    used = max(("off", "estimate", "mocap"), key=[s.feedback for s in part].count)
+    used = max(SOURCES, key=[s.feedback for s in part].count)
     ik = "ikp" if mode == "ppc-ikp" else "ik"
     run = evaluate.Run("udp_demo", case, mode, ik, target, tip, feedback=used)
     return ShapeResult(run, scoring.rmse_yz(tip, est), frames)

@@ -27,6 +27,7 @@ import numpy as np
 from tailctl.config import Config
 from tailctl.evaluation import scoring
 from tailctl.ppc import trajectories
+from tailctl.ppc.feedback import SOURCES
 from tailctl.ppc.pipeline import Models, Pipeline, feedback_from_config
 from tailctl.ppc.stream import StreamingSession
 
@@ -292,7 +293,7 @@ def suite(
 
 
 #: Closed-loop feedback variants and twin tails of the evaluation.
-FEEDBACK = ("off", "estimate", "mocap")
+FEEDBACK = SOURCES
 TAILS = ("default", "held-out")
 
 

@@ -17,6 +17,7 @@ import numpy as np
 
 from tailctl.evaluation import scoring
 from tailctl.evaluation.evaluate import NON_STATIC, QUASI_STATIC, SWEEPS, Run, hysteresis_pct
+from tailctl.ppc.feedback import SOURCES
 from tailctl.ppc.trajectories import TICK_S
 
 #: The compensated modes whose gain over IK-only the report states.
@@ -47,7 +48,7 @@ def feedback_summary(runs: Sequence[Run]) -> list[dict[str, Any]]:
     modes = {r.mode for r in runs if r.feedback != "off"}
     out = []
     for tail in ("default", "held-out"):
-        for feedback in ("off", "estimate", "mocap"):
+        for feedback in SOURCES:
             for kind, shapes in (("non-static", NON_STATIC), ("quasi-static", QUASI_STATIC)):
                 got = [
                     r.row()["nrmse_pct"]

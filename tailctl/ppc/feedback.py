@@ -34,7 +34,7 @@ import numpy as np
 
 #: What the daemon can be told (``ppc.feedback``) and what can be in effect.
 SETTINGS = ("auto", "off", "estimate", "mocap")
-SOURCES = ("off", "estimate", "mocap")
+SOURCES = ("off", "estimate", "mocap")  # also the feedback variants of every evaluation
 #: A mocap frame further than this from the last accepted one (within `JUMP_WINDOW_S`) is a
 #: wrong marker or a swap, not the tip: it is dropped, never followed.
 MAX_JUMP_MM = 50.0
