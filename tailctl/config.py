@@ -257,6 +257,10 @@ class VizConfig:
     max_clients: int = span(1, 32, "clients", default=4)
     # A client whose unsent data exceeds this loses messages (counted) instead of queueing.
     client_buffer_kb: int = span(16, 65_536, "KiB", default=1024)
+    # Sends a second, each carrying every sample since the last. A send costs the daemon
+    # ≈ 0.4 ms of CPU however few samples it holds (`bench loop --viz-client`), so more is
+    # smoother to watch and dearer.
+    update_hz: float = span(1, 50, "Hz", default=5.0)
 
 
 @dataclass(frozen=True)

@@ -45,3 +45,7 @@ def test_bench_loop_with_a_foxglove_client_prints_both_windows(
     assert viz["client_messages"] >= 8 * 0.5 * figures["ticks"] * 0.5
     assert viz["server"]["sent"] >= viz["client_messages"]
     assert isinstance(viz["p99_change_pct"], float) and isinstance(viz["cpu_change_pct"], float)
+    # flushes came from the client windows' ticks (viz.update_hz 5: about one in 10 ticks)
+    assert viz["flushes"] >= 0.5 * 5 * viz["with_client"]["seconds"]
+    assert 0 < viz["flush_ms_p50"] <= viz["flush_ms_max"]
+    assert 0 <= viz["ticks_woken_during_a_flush"] <= viz["flushes"]

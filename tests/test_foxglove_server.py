@@ -140,3 +140,25 @@ def test_a_client_that_does_not_read_loses_messages_not_the_daemon(served: Serve
         status = served.server.status()
         assert status["dropped"] > 0 and status["clients"] == 1
         assert status["sent"] + status["dropped"] == 200 * 5 * 8
+
+
+def test_the_tick_asks_for_a_flush_once_its_rows_span_a_period(served: Served) -> None:
+    """No timer: the tick's own `offer` wakes the event loop (just after a tick, so a flush
+    never overlaps the next one's wake), and rows nobody watches are not kept."""
+    assert served.server.period_s == pytest.approx(0.2)  # viz.update_hz 5
+    for i in range(20):  # nobody connected: nothing is kept for whoever comes later
+        served.server.offer(_row(i))
+    client, channels = _connect(served)
+    with client:
+        (sub,) = client.subscribe([channels["/tail/pressure"]])
+        served.until(lambda: served.subscribed() == 1)
+        served.server.offer(_row(100))  # the first row asks at once
+        assert json.loads(client.message()[2])["tick"] == 100
+        for i in range(101, 110):  # 0.18 s of rows: held for the next flush
+            served.server.offer(_row(i))
+        client.send(0x9, b"held?")
+        assert client.recv() == (0xA, b"held?")  # the pong, and no pressure before it
+        served.server.offer(_row(110))  # 0.2 s after the last ask
+        got = [client.message() for _ in range(10)]
+        assert [g[0] for g in got] == [sub] * 10
+        assert [json.loads(g[2])["tick"] for g in got] == list(range(101, 111))

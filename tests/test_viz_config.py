@@ -17,6 +17,7 @@ def test_defaults() -> None:
     cfg = from_dict(None)
     assert cfg.viz.enabled is None and (cfg.viz.bind, cfg.viz.port) == ("0.0.0.0", 8765)
     assert cfg.viz.max_clients == 4 and cfg.viz.client_buffer_kb == 1024
+    assert cfg.viz.update_hz == 5.0
     assert cfg.recorder.format == "mcap"
 
 
@@ -27,6 +28,7 @@ def test_defaults() -> None:
         ({"viz": {"enabled": "yes"}}, "viz.enabled: expected true or false, got 'yes'"),
         ({"viz": {"max_clients": 0}}, "viz.max_clients: clients 0 out of range 1..32"),
         ({"viz": {"colour": "red"}}, "viz.colour: unknown key"),
+        ({"viz": {"update_hz": 0}}, "viz.update_hz: Hz 0 out of range 1..50"),
         ({"recorder": {"format": "hdf5"}}, "recorder.format: 'hdf5' is not one of: mcap, npz"),
     ],
 )

@@ -3,11 +3,13 @@
 Figures: tick lateness, overruns, CPU, and UDP datagram → valve write latency. The HIL timing
 check (`tailctl.checks.timing`) runs the same bench on the rig's own buses.
 
-With ``viz_client`` the live view is on and the run is four equal windows, A B A B: A with no
-Foxglove client, B with one (`tailctl.bench.foxglove_client` in its own process, as a lab's
-laptop would be) subscribed to every channel. Alternating windows of the same run keep a
-drift in the machine's other load from passing for the client's cost; lateness p99 and CPU
-are printed for each kind of window.
+With ``viz_client`` the live view is on and the run alternates equal windows of about
+`VIZ_WINDOW_S`, A B A B …: A with no Foxglove client, B with one
+(`tailctl.bench.foxglove_client` in its own process, as a lab's laptop would be) subscribed
+to every channel. Many short alternating windows of the same run keep a drift or a burst in
+the machine's other load from passing for the client's cost (with four windows, run-to-run
+p99 changes of −70 … +130 % were seen for the same code); lateness p99 and CPU are printed
+for each kind of window, pooled over its windows.
 """
 
 from __future__ import annotations
@@ -29,9 +31,11 @@ from tailctl.daemon import Runtime, SetpointPipeline, TickRecord
 from tailctl.hal.rig import Hardware, open_hardware
 from tailctl.net.protocol import STATE_NAMES, Command, Kind, encode_command, encode_samples
 from tailctl.ppc import trajectories
+from tailctl.telemetry.foxglove import FoxgloveServer
 from tailctl.telemetry.sdnotify import Notifier
 
 WARMUP_TICKS = 10
+VIZ_WINDOW_S = 5.0
 
 
 class _Sender(threading.Thread):
@@ -87,21 +91,54 @@ class _Window:
     cpu_s: float
     tick_cpu_s: float  # the tick thread's share
     loop_cpu_s: float  # the asyncio thread's share (network, live view)
-    first: int
-    last: int
+    lateness_us: np.ndarray  # the window's ticks (the warm-up's left out)
 
 
-def _window_figures(windows: list[_Window], lateness_s: np.ndarray) -> dict[str, Any]:
-    lat = np.concatenate([lateness_s[max(w.first, WARMUP_TICKS) : w.last] for w in windows])
-    lat = lat * 1e6
+def _window_figures(windows: list[_Window]) -> dict[str, Any]:
+    parts = [w.lateness_us for w in windows]
+    lat = np.concatenate(parts)
     wall = sum(w.wall_s for w in windows)
     return {
         "seconds": round(wall, 2),
         "lateness_p50_us": round(float(np.percentile(lat, 50)), 1),
         "lateness_p99_us": round(float(np.percentile(lat, 99)), 1),
+        # each window's own p99: the spread is the machine's noise the pooled figure sits in
+        "window_p99_us": [round(float(np.percentile(p, 99)), 1) for p in parts if p.size],
         "cpu_pct": round(100.0 * sum(w.cpu_s for w in windows) / wall, 2),
         "tick_thread_cpu_pct": round(100.0 * sum(w.tick_cpu_s for w in windows) / wall, 2),
         "event_loop_cpu_pct": round(100.0 * sum(w.loop_cpu_s for w in windows) / wall, 2),
+    }
+
+
+def _time_flushes(server: FoxgloveServer, spans: list[tuple[float, float]]) -> None:
+    """Note when each of the live view's flushes starts and ends (this run's server only)."""
+    flush = server.flush
+
+    def timed() -> None:
+        start = time.monotonic()
+        flush()
+        spans.append((start, time.monotonic()))
+
+    server.flush = timed  # type: ignore[method-assign]
+
+
+def _flush_figures(
+    spans: list[tuple[float, float]], deadlines: list[float], spin_s: float
+) -> dict[str, Any]:
+    """How long flushes took, and how many ticks woke while one ran: a flush holding the
+    interpreter lock from a tick's wake (``spin_s`` before its deadline) to the deadline is
+    the one way publishing can make a tick late."""
+    if not spans:
+        return {"flushes": 0}
+    start, end = np.asarray(spans).T
+    ticks = np.sort(np.asarray(deadlines))
+    woken = np.searchsorted(ticks, end + spin_s, "left") - np.searchsorted(ticks, start, "right")
+    took = (end - start) * 1e3
+    return {
+        "flushes": len(spans),
+        "flush_ms_p50": round(float(np.percentile(took, 50)), 3),
+        "flush_ms_max": round(float(took.max()), 3),
+        "ticks_woken_during_a_flush": int(np.clip(woken, 0, None).sum()),
     }
 
 
@@ -168,12 +205,15 @@ def bench_loop(
     runtime = Runtime(cfg, hardware, pipeline=pipeline, notifier=Notifier({}))
     daemon = runtime.daemon
     latencies: list[float] = []
+    deadlines: list[float] = []
+    flushes: list[tuple[float, float]] = []  # the live view's flushes, monotonic start, end
     last_applied: list[Any] = [None]
     publish = daemon.on_tick
     assert publish is not None
 
     def on_tick(record: TickRecord) -> None:
         publish(record)
+        deadlines.append(record.t)
         applied = record.applied
         if applied is not None and applied is not last_applied[0]:
             last_applied[0] = applied
@@ -209,7 +249,9 @@ def bench_loop(
             cpu = _cpu_s() - sender.cpu_s - cpu0
             tick, loop = daemon.loop.cpu_s - tick0, time.thread_time() - loop0
             wall = time.monotonic() - wall0
-            return _Window(wall, cpu, tick, loop, first, daemon.loop.samples)
+            recent = daemon.loop.recent_lateness_s()
+            ticks = max(0, min(len(recent), daemon.loop.samples - max(first, WARMUP_TICKS)))
+            return _Window(wall, cpu, tick, loop, recent[len(recent) - ticks :] * 1e6)
 
         windows: dict[str, list[_Window]] = {"without_client": [], "with_client": []}
         try:  # however the measuring ends, the daemon is stopped (its thread would hang on)
@@ -217,8 +259,10 @@ def bench_loop(
             if viz_client:
                 if runtime.viz is None:
                     raise RuntimeError(f"bench loop --viz-client: {runtime.viz_error}")
-                span = seconds / 4
-                for name in ("without_client", "with_client") * 2:
+                _time_flushes(runtime.viz, flushes)
+                pairs = max(2, round(seconds / (2 * VIZ_WINDOW_S)))
+                span = seconds / (2 * pairs)
+                for name in ("without_client", "with_client") * pairs:
                     client = None
                     if name == "with_client":
                         client = await _start_client(runtime.viz.address, span)
@@ -257,9 +301,8 @@ def bench_loop(
             sched=runtime.loop_thread.sched,
         )
         if viz_client:
-            every = daemon.loop.recent_lateness_s()
-            without = _window_figures(windows["without_client"], every)
-            with_client = _window_figures(windows["with_client"], every)
+            without = _window_figures(windows["without_client"])
+            with_client = _window_figures(windows["with_client"])
             figures["viz"] = {
                 "without_client": without,
                 "with_client": with_client,
@@ -267,6 +310,8 @@ def bench_loop(
                     without["lateness_p99_us"], with_client["lateness_p99_us"]
                 ),
                 "cpu_change_pct": _change_pct(without["cpu_pct"], with_client["cpu_pct"]),
+                "windows": len(all_windows),
+                **_flush_figures(flushes, deadlines, runtime.loop_thread.spin_s),
                 "client_messages": client_messages,
                 "server": runtime.viz.status() if runtime.viz else runtime.viz_error,
             }

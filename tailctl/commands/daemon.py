@@ -258,6 +258,6 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--viz-client",
         action="store_true",
-        help="live view on; windows A B A B without / with a subscribed Foxglove client",
+        help="live view on; alternating 5 s windows without / with a subscribed Foxglove client",
     )
     p.set_defaults(func=_bench_loop)

@@ -78,8 +78,12 @@ class Runtime:
 
     def _on_tick(self, record: TickRecord) -> None:
         recorder, viz = self.recorder, self.viz
-        if recorder is not None or viz is not None:
-            queue = self.daemon.inputs.mocap_queue
+        if viz is not None and not viz.clients:
+            viz = None  # a live view nobody watches costs the tick nothing
+        queue = self.daemon.inputs.mocap_queue
+        if recorder is None and viz is None:
+            queue.clear()  # samples nobody takes now are stale for whoever comes later
+        else:
             while queue:
                 at, yz = queue.popleft()
                 if recorder is not None:
@@ -293,6 +297,7 @@ class Runtime:
             Clock(time.time(), time.monotonic()),
             max_clients=viz.max_clients,
             client_buffer_kb=viz.client_buffer_kb,
+            update_hz=viz.update_hz,
             metadata={"rate_hz": f"{self.cfg.control.rate_hz:g}"},
         )
         try:

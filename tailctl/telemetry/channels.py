@@ -92,26 +92,30 @@ class Topic:
     topic: str
     schema_name: str
     properties: dict[str, Any]
-    encode: Callable[[Row], str]  # the JSON text (formatted directly: the live view's hot path)
+    # The JSON text from the row and its `stamp_text` (made once a row, not once a topic),
+    # formatted directly: the live view's hot path.
+    encode: Callable[[Row, str], str]
     decode: Callable[[Mapping[str, Any], Columns], None]
+    ticked: bool = True  # a tick's row (with ``tick``); False: a mocap sample at its arrival
 
     def schema(self) -> str:
         return json.dumps({"type": "object", "properties": self.properties}, sort_keys=True)
 
 
-def _stamp(row: Row) -> str:
+def stamp_text(row: Row) -> str:
+    """The ``t`` and ``tick`` fields every tick topic starts with."""
     return f'"t":{float(row["t"])!r},"tick":{int(row["tick"])}'
 
 
-def _valves(row: Row) -> str:
+def _valves(row: Row, stamp: str) -> str:
     bits = int(row["valves"])
-    return f'{{{_stamp(row)},"bits":{bits},"drive":[{",".join(map(str, _drive(bits)))}]}}'
+    return f'{{{stamp},"bits":{bits},"drive":[{",".join(map(str, _drive(bits)))}]}}'
 
 
-def _state(row: Row) -> str:
+def _state(row: Row, stamp: str) -> str:
     state = int(row["state"])
     name, reason = STATE_NAMES[state], json.dumps(str(row["reason"]))
-    return f'{{{_stamp(row)},"state":{state},"name":"{name}","reason":{reason}}}'
+    return f'{{{stamp},"state":{state},"name":"{name}","reason":{reason}}}'
 
 
 def _put(cols: Columns, **values: Any) -> None:
@@ -124,14 +128,14 @@ TICK_TOPICS: tuple[Topic, ...] = (
         "/tail/pressure",
         "tailctl.Pressure",
         {**STAMP, "kpa": _array(NUM, "measured chamber pressure, kPa abs")},
-        lambda r: f'{{{_stamp(r)},"kpa":{_fs(r["kpa"])}}}',
+        lambda r, s: f'{{{s},"kpa":{_fs(r["kpa"])}}}',
         lambda m, c: _put(c, t=m["t"], tick=m["tick"], kpa=[_back(v) for v in m["kpa"]]),
     ),
     Topic(
         "/tail/setpoint",
         "tailctl.Setpoint",
         {**STAMP, "kpa": _array(NUM, "set-point, kPa abs (null = none)")},
-        lambda r: f'{{{_stamp(r)},"kpa":{_fs(r["setpoint"])}}}',
+        lambda r, s: f'{{{s},"kpa":{_fs(r["setpoint"])}}}',
         lambda m, c: _put(c, setpoint=[_back(v) for v in m["kpa"]]),
     ),
     Topic(
@@ -149,16 +153,14 @@ TICK_TOPICS: tuple[Topic, ...] = (
         "/tail/target",
         "tailctl.Target",
         {**STAMP, "y": NUM, "z": NUM},
-        lambda r: f'{{{_stamp(r)},"y":{_f(r["target"][0])},"z":{_f(r["target"][1])}}}',
+        lambda r, s: f'{{{s},"y":{_f(r["target"][0])},"z":{_f(r["target"][1])}}}',
         lambda m, c: _put(c, target=_unpoint(m)),
     ),
     Topic(
         "/tail/tip",
         "tailctl.Tip",
         {**STAMP, "estimate": POINT, "mocap": POINT},
-        lambda r: (
-            f'{{{_stamp(r)},"estimate":{_point(r["estimate"])},"mocap":{_point(r["mocap"])}}}'
-        ),
+        lambda r, s: f'{{{s},"estimate":{_point(r["estimate"])},"mocap":{_point(r["mocap"])}}}',
         lambda m, c: _put(c, estimate=_unpoint(m["estimate"]), mocap=_unpoint(m["mocap"])),
     ),
     Topic(
@@ -172,8 +174,8 @@ TICK_TOPICS: tuple[Topic, ...] = (
         "/tail/loop",
         "tailctl.Loop",
         {**STAMP, "lateness_us": NUM, "skipped": INT},
-        lambda r: (
-            f'{{{_stamp(r)},"lateness_us":{_f(r["lateness_us"])},"skipped":{_count(r["skipped"])}}}'
+        lambda r, s: (
+            f'{{{s},"lateness_us":{_f(r["lateness_us"])},"skipped":{_count(r["skipped"])}}}'
         ),
         lambda m, c: _put(c, lateness_us=_back(m["lateness_us"]), skipped=_back(m["skipped"])),
     ),
@@ -181,9 +183,8 @@ TICK_TOPICS: tuple[Topic, ...] = (
         "/tail/drops",
         "tailctl.Drops",
         {**STAMP, "net": INT, "telemetry": INT},
-        lambda r: (
-            f'{{{_stamp(r)},"net":{_count(r["net_drops"])},'
-            f'"telemetry":{_count(r["telemetry_drops"])}}}'
+        lambda r, s: (
+            f'{{{s},"net":{_count(r["net_drops"])},"telemetry":{_count(r["telemetry_drops"])}}}'
         ),
         lambda m, c: _put(c, net_drops=_back(m["net"]), telemetry_drops=_back(m["telemetry"])),
     ),
@@ -193,8 +194,9 @@ MOCAP_TOPIC = Topic(
     "/tail/mocap",
     "tailctl.Mocap",
     {"t": STAMP["t"], "y": NUM, "z": NUM},
-    lambda r: f'{{"t":{float(r["t"])!r},"y":{_f(r["yz"][0])},"z":{_f(r["yz"][1])}}}',
+    lambda r, _: f'{{"t":{float(r["t"])!r},"y":{_f(r["yz"][0])},"z":{_f(r["yz"][1])}}}',
     lambda m, c: _put(c, t=m["t"], yz=_unpoint(m)),
+    ticked=False,
 )
 
 TOPICS: tuple[Topic, ...] = (*TICK_TOPICS, MOCAP_TOPIC)
@@ -207,8 +209,11 @@ def channel_specs() -> list[ChannelSpec]:
     ]
 
 
-def encode(topic: Topic, row: Row) -> bytes:
-    return topic.encode(row).encode()
+def encode(topic: Topic, row: Row, stamp: str | None = None) -> bytes:
+    """One message; ``stamp`` is the row's `stamp_text` when the caller has it already."""
+    if stamp is None:
+        stamp = stamp_text(row) if topic.ticked else ""
+    return topic.encode(row, stamp).encode()
 
 
 class Clock:

@@ -2,9 +2,12 @@
 
 Why our own (RFC 6455 framing and the Foxglove spec are small): it needs no package on the
 Pi's core install, runs on the daemon's own event loop, and its back-pressure is ours. The
-tick thread only appends its row to a deque (`offer`); a task on the event loop drains it
-every `PUMP_S`, JSON-encodes each subscribed topic once and queues the binary Message Data
-frames of a client in one write, without waiting. A client whose send buffer is over
+tick thread only appends its row to a deque (`offer`), and once the rows span a period of
+``viz.update_hz`` it asks the event loop for a flush, which JSON-encodes each subscribed
+topic once and queues the binary Message Data frames of a client in one write, without
+waiting. The flush is started by a tick, so it runs just after one and is long done before
+the next wakes: a flush on a timer sometimes held the interpreter lock when the tick woke and
+made it late by the flush's length. A client whose send buffer is over
 ``viz.client_buffer_kb`` loses messages (counted in ``dropped``), never the tick.
 
 What is spoken: the HTTP upgrade (``Sec-WebSocket-Protocol: foxglove.websocket.v1``),
@@ -21,6 +24,7 @@ import base64
 import contextlib
 import hashlib
 import json
+import math
 import struct
 import time
 from collections import deque
@@ -35,10 +39,6 @@ log = structlog.get_logger("tailctl.viz")
 
 SUBPROTOCOL = "foxglove.websocket.v1"
 WS_GUID = b"258EAFA5-E914-47DA-95CA-C5AB0DC85B11"
-# Flush period. A send to a client is the dearest part (≈ 150 µs of daemon CPU each on
-# loopback, cProfile in `bench loop --viz-client`): 2–3 ticks a write halve the client's cost
-# against 20 ms, and 50 ms is still live to the eye; every sample is sent.
-PUMP_S = 0.05
 MAX_CLIENT_FRAME = 64 * 1024
 HANDSHAKE_TIMEOUT_S = 5.0
 OP_TEXT, OP_BINARY, OP_CLOSE, OP_PING, OP_PONG = 0x1, 0x2, 0x8, 0x9, 0xA
@@ -124,11 +124,14 @@ class FoxgloveServer:
         *,
         max_clients: int = 4,
         client_buffer_kb: int = 1024,
+        update_hz: float = 5.0,
         metadata: Mapping[str, str] | None = None,
     ) -> None:
         self.bind, self.port, self.clock = bind, port, clock
         self.max_clients = max_clients
         self.buffer_bytes = client_buffer_kb * 1024
+        # a flush of cold code costs ≈ 0.4 ms of CPU however few rows it has: rows go in batches
+        self.period_s = 1.0 / update_hz
         self.metadata = dict(metadata or {})
         self.specs = channels.channel_specs()
         self.topics = dict(zip((s.id for s in self.specs), channels.TOPICS, strict=True))
@@ -136,20 +139,31 @@ class FoxgloveServer:
         self._rows: deque[Mapping[str, Any]] = deque(maxlen=256)
         self._mocap: deque[Mapping[str, Any]] = deque(maxlen=256)
         self._server: asyncio.Server | None = None
-        self._pump: asyncio.Task[None] | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._asked_at = -math.inf  # ``t`` of the row that last asked for a flush
+        self._flush_asked = False
         self.address: tuple[str, int] | None = None
         self.sent = 0
         self.rejected = 0
         self._gone_dropped = 0
         self.session = str(time.time_ns())
 
-    # ---- tick thread: one append each, nothing else
+    # ---- tick thread: an append, and once a period a wake-up of the event loop
 
     def offer(self, row: Mapping[str, Any]) -> None:
+        if not self.clients:  # nobody watching: nothing kept, nothing to wake
+            return
         self._rows.append(row)
+        t, loop = float(row["t"]), self._loop
+        if self._flush_asked or loop is None or t - self._asked_at < self.period_s - 1e-3:
+            return
+        self._flush_asked, self._asked_at = True, t
+        with contextlib.suppress(RuntimeError):  # the event loop has closed: we are stopping
+            loop.call_soon_threadsafe(self._flush_asked_for)
 
     def offer_mocap(self, t: float, yz: tuple[float, float]) -> None:
-        self._mocap.append({"t": t, "yz": yz})
+        if self.clients:
+            self._mocap.append({"t": t, "yz": yz})
 
     # ---- event loop
 
@@ -158,16 +172,13 @@ class FoxgloveServer:
         return self._gone_dropped + sum(c.dropped for c in self.clients)
 
     async def start(self) -> None:
+        self._loop = asyncio.get_running_loop()
         self._server = await asyncio.start_server(self._handle, self.bind, self.port)
         self.address = self._server.sockets[0].getsockname()[:2]
-        self._pump = asyncio.get_running_loop().create_task(self._pump_loop())
         log.info("viz.listening", address=f"{self.address[0]}:{self.address[1]}")
 
     async def close(self) -> None:
-        if self._pump is not None:
-            self._pump.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._pump
+        self._loop = None
         for client in list(self.clients):
             client.send(OP_CLOSE, struct.pack("!H", 1001))
             client.writer.close()
@@ -183,39 +194,36 @@ class FoxgloveServer:
             "rejected": self.rejected,
         }
 
-    async def _pump_loop(self) -> None:
-        while True:
-            await asyncio.sleep(PUMP_S)
-            self.flush()
+    def _flush_asked_for(self) -> None:
+        self._flush_asked = False
+        self.flush()
 
     def flush(self) -> None:
         """Encode every row offered since the last flush (subscribed topics only, each once)
         and queue it, one write per client."""
         rows, mocap = self._rows, self._mocap
-        wanted: dict[int, list[tuple[_Client, bytes]]] = {}
-        for client in self.clients:
+        batches: dict[_Client, list[bytes]] = {client: [] for client in self.clients}
+        Job = tuple[channels.Topic, list[tuple[list[bytes], bytes]]]  # → (client's batch, head)
+        jobs: dict[int, Job] = {}
+        for client, batch in batches.items():
             for sub_id, channel_id in client.subscriptions.items():
-                head = struct.pack("<BI", MESSAGE_DATA, sub_id)
-                wanted.setdefault(channel_id, []).append((client, head))
-        Job = tuple[channels.Topic, list[tuple[_Client, bytes]]]
-        tick_jobs: list[Job] = []
-        mocap_jobs: list[Job] = []
-        for channel_id, targets in wanted.items():
-            topic = self.topics[channel_id]
-            (mocap_jobs if topic is channels.MOCAP_TOPIC else tick_jobs).append((topic, targets))
-        batches: dict[_Client, list[bytes]] = {}
+                job = jobs.setdefault(channel_id, (self.topics[channel_id], []))
+                job[1].append((batch, struct.pack("<BI", MESSAGE_DATA, sub_id)))
+        tick_jobs = [j for j in jobs.values() if j[0].ticked]
+        mocap_jobs = [j for j in jobs.values() if not j[0].ticked]
         for source, todo in ((rows, tick_jobs), (mocap, mocap_jobs)):
             while source:
                 row = source.popleft()
                 if not todo:
                     continue
                 stamp = struct.pack("<Q", self.clock.ns(float(row["t"])))
+                text = channels.stamp_text(row) if source is rows else ""
                 for topic, targets in todo:
-                    body = stamp + channels.encode(topic, row)
-                    for client, head in targets:
-                        batches.setdefault(client, []).append(frame(OP_BINARY, head + body))
+                    body = stamp + topic.encode(row, text).encode()
+                    for batch, head in targets:
+                        batch.append(frame(OP_BINARY, head + body))
         for client, frames in batches.items():
-            if client.send_frames(frames):
+            if frames and client.send_frames(frames):
                 self.sent += len(frames)
 
     # ---- one connection
@@ -228,6 +236,9 @@ class FoxgloveServer:
             if not await self._upgrade(reader, writer):
                 return
             client = _Client(writer, peer, self.buffer_bytes)
+            if not self.clients:  # rows left from a client that has gone are old news
+                self._rows.clear()
+                self._mocap.clear()
             self.clients.add(client)
             log.info("viz.client", peer=peer, clients=len(self.clients))
             client.send_json(

@@ -63,9 +63,9 @@ class McapSink:
         ns = self.clock.ns
         for i in range(len(ticks["t"]) if ticks else 0):
             row = {name: col[i] for name, col in ticks.items()}
-            stamp = ns(float(row["t"]))
+            stamp, text = ns(float(row["t"])), channels.stamp_text(row)
             for topic in channels.TICK_TOPICS:
-                yield CHANNEL_IDS[topic.topic], stamp, channels.encode(topic, row)
+                yield CHANNEL_IDS[topic.topic], stamp, channels.encode(topic, row, text)
         mocap_id = CHANNEL_IDS[channels.MOCAP_TOPIC.topic]
         for i in range(len(mocap["t"]) if mocap else 0):
             row = {"t": mocap["t"][i], "yz": mocap["yz"][i]}
