@@ -229,6 +229,7 @@ TRAIN_OPTIONS = (
     ("--trajectories", "trajectories"),
     ("--traj-ticks", "traj_ticks"),
     ("--threads", "threads"),
+    ("--from", "start_from"),
 )
 
 
@@ -237,7 +238,7 @@ def _train(args: argparse.Namespace) -> int:
     import torch
 
     from tailctl.learn import dataset as dsmod
-    from tailctl.learn import pipeline, report
+    from tailctl.learn import pipeline, report, warmstart
 
     torch.set_num_threads(args.threads)
     ds = dsmod.Dataset.load(args.data)
@@ -254,12 +255,14 @@ def _train(args: argparse.Namespace) -> int:
     for name in names:
         t0 = time.monotonic()
         _say(f"train {name}: {len(ds.train)} training sets, {len(ds.test)} test sets")
+        start = warmstart.start_net(args.start_from, name) if args.start_from else None
+        if start is not None:
+            _say(f"{name}: fine-tuning {args.start_from}'s net ({start.spec})")
+        spec = _spec(args, name)
         if name == "pcomp":
-            infos[name] = pipeline.train_pcomp(ds, run, cfg, pcfg, command, _spec(args, name), _say)
+            infos[name] = pipeline.train_pcomp(ds, run, cfg, pcfg, command, spec, _say, start)
         else:
-            infos[name] = pipeline.train_recorded(
-                name, ds, run, cfg, command, _spec(args, name), _say
-            )
+            infos[name] = pipeline.train_recorded(name, ds, run, cfg, command, spec, _say, start)
         seconds[name] = time.monotonic() - t0
     _say(f"train: {', '.join(names)} in {time.monotonic() - t_all:.1f} s; checkpoints in {run}")
     if args.net == "all":
@@ -388,6 +391,13 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     tr.add_argument("--trajectories", type=int, default=200, help="P-comp trajectories")
     tr.add_argument("--traj-ticks", type=int, default=960, help="P-comp trajectory length")
     tr.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    tr.add_argument(
+        "--from",
+        dest="start_from",
+        metavar="DIR",
+        help="fine-tune the nets of DIR (a run folder's checkpoints, or a models folder such "
+        "as the shipped models/) on this data instead of training new ones",
+    )
     tr.set_defaults(func=_train)
     needs_extra(tr, "train")
 

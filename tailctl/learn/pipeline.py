@@ -26,6 +26,9 @@ from tailctl.learn.train import TrainConfig, fit, stream_rmse
 from tailctl.ppc.metadata import rmse_keys
 
 Log = Callable[[str], None]
+#: Fine-tuning's rate, as a fraction of the net's own: it refines a solution (measured in
+#: models/README.md, 3 sets of a held-out tail).
+FINE_TUNE_LR = 0.3
 RECORDED_NETS = ("fk", "ik", "ikp", "ik_gru")
 ALL_NETS = (*RECORDED_NETS, "pcomp")
 VAL_FRACTION = 0.15
@@ -124,6 +127,21 @@ def load_checkpoint(path: Path) -> tuple[SeqNet, dict[str, Any]]:
     return net, ck
 
 
+def fine_tuning(
+    cfg: TrainConfig, start: SeqNet | None, name: str, x: np.ndarray, y: np.ndarray
+) -> TrainConfig:
+    """The training config for a net that starts from ``start`` (None: from scratch), which
+    must take this data's inputs and outputs."""
+    if start is None:
+        return cfg
+    if (start.n_in, start.n_out) != (x.shape[1], y.shape[1]):
+        raise dsmod.DatasetError(
+            f"{name}: the net to fine-tune maps {start.n_in} → {start.n_out} features, this "
+            f"data set {x.shape[1]} → {y.shape[1]}"
+        )
+    return dataclasses.replace(cfg, lr=cfg.lr or start.spec.lr * FINE_TUNE_LR, keep_start=True)
+
+
 def data_info(ds: dsmod.Dataset) -> dict[str, Any]:
     return {
         "fingerprint": ds.fingerprint(),
@@ -141,8 +159,11 @@ def train_recorded(
     command: str,
     spec: NetSpec | None = None,
     log: Log = print,
+    start: SeqNet | None = None,
 ) -> dict[str, Any]:
-    """Train one of FK / IK / IKP / IK-GRU on the data set; save ``run/<name>.pt``."""
+    """Train one of FK / IK / IKP / IK-GRU on the data set; save ``run/<name>.pt``.
+    With ``start`` (`tailctl.learn.warmstart`), fine-tune that net (its sizes and
+    normalisation) instead of a new one."""
     train_pairs = [dsmod.pairs(name, ds.sets[i]) for i in ds.train]
     test_pairs = [dsmod.pairs(name, ds.sets[i]) for i in ds.test]
     parts = [dsmod.split_validation(x, y, VAL_FRACTION) for x, y in train_pairs]
@@ -150,12 +171,13 @@ def train_recorded(
     # Validation: each set's last part, run as the continuation of the whole set.
     val_from = [len(p[0][0]) for p in parts]
     torch.manual_seed(cfg.seed)
-    net = build(
+    net = start or build(
         name,
         np.concatenate([x for x, _ in fit_pairs]),
         np.concatenate([y for _, y in fit_pairs]),
         spec or DEFAULT[name],
     )
+    cfg = fine_tuning(cfg, start, name, *fit_pairs[0])
     hist = fit(net, fit_pairs, train_pairs, cfg, log, label=name, val_from=val_from)
     test_sets = [rmse_dict(name, stream_rmse(net, x, y)) for x, y in test_pairs]
     info = {
@@ -182,8 +204,10 @@ def train_pcomp(
     command: str,
     spec: NetSpec | None = None,
     log: Log = print,
+    start: SeqNet | None = None,
 ) -> dict[str, Any]:
-    """ΔP targets through the frozen FK and IK of ``run``, then P-comp on (E_T → ΔP)."""
+    """ΔP targets through the frozen FK and IK of ``run``, then P-comp on (E_T → ΔP),
+    fine-tuning ``start`` if given."""
     fk, _ = load_checkpoint(run / "fk.pt")
     ik, _ = load_checkpoint(run / "ik.pt")
     tips = np.concatenate([ds.sets[i].tip for i in ds.train])
@@ -210,12 +234,13 @@ def train_pcomp(
 
     fit_pairs = seqs(fit_i)
     torch.manual_seed(cfg.seed)
-    net = build(
+    net = start or build(
         "pcomp",
         dp.error[fit_i].reshape(-1, 2),
         dp.dp[fit_i].reshape(-1, dp.dp.shape[-1]),
         spec or DEFAULT["pcomp"],
     )
+    cfg = fine_tuning(cfg, start, "pcomp", *fit_pairs[0])
     hist = fit(net, fit_pairs, seqs(val_i), cfg, log, label="pcomp")
     fam_stats = {
         fam: {

@@ -42,6 +42,9 @@ class TrainConfig:
     seed: int = 0
     lr: float | None = None  # None: the net's Table I rate
     input_noise: float = 0.0  # std of Gaussian noise on the normalised inputs in training
+    # Fine-tuning: the net as given is the first candidate (training must beat it on
+    # validation to replace it), and its linear path is not refitted.
+    keep_start: bool = False
 
 
 @dataclass
@@ -124,11 +127,14 @@ def fit(
     opt = torch.optim.Adam([g for g in groups if g["params"]], lr=lr)
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=cfg.lr_patience)
     hist = History()
-    if net.linear is not None:
+    if net.linear is not None and not cfg.keep_start:
         net.fit_linear(list(train))
         # The ridge start is a candidate too: training must beat it to replace it.
         hist.best_val = stream_mse(net, val, val_from)
         log(f"{label} epoch   0  linear path at its ridge solution  val {hist.best_val:.4f}")
+    elif cfg.keep_start:
+        hist.best_val = stream_mse(net, val, val_from)
+        log(f"{label} epoch   0  the net fine-tuning starts from  val {hist.best_val:.4f}")
     best_state = {k: v.clone() for k, v in net.state_dict().items()}
     t_start = time.monotonic()
     # Each row carries the play state it starts from, so a stream cut anywhere inherits the

@@ -68,8 +68,29 @@ def _other(graph: onnx.GraphProto, node: onnx.NodeProto, flowing: str) -> np.nda
     return _const(graph, names[1 - names.index(flowing)])
 
 
-def lean_net(net: LoadedNet) -> LeanNet | None:
-    """The folded form of ``net``'s streaming graph, or None if it is not the known pattern."""
+@dataclass(frozen=True)
+class PlainLayers:
+    """The exported paper net's parts as they are in its graph (ONNX layouts, float64)."""
+
+    op: str  # "LSTM" | "GRU"
+    attributes: dict[str, object]
+    x_mean: np.ndarray  # [F]
+    x_std: np.ndarray
+    w: np.ndarray  # [1, G·H, F], ONNX gate order
+    r: np.ndarray  # [1, G·H, H]
+    b: np.ndarray  # [1, 2·G·H]
+    fc1_w: np.ndarray  # [H, N] (MatMul's operand: FC1's weight transposed)
+    fc1_b: np.ndarray  # [N]
+    fc2_w: np.ndarray  # [N, O]
+    fc2_b: np.ndarray  # [O]
+    y_std: np.ndarray  # [O]
+    y_mean: np.ndarray
+
+
+def plain_layers(net: LoadedNet) -> PlainLayers | None:
+    """The parts of ``net``'s streaming graph, or None if it is not the paper net's pattern.
+
+    Also what fine-tuning starts from (`tailctl.learn.warmstart`)."""
     g = net.proto.graph
     body = [n for n in g.node if n.op_type != "Constant"]
     ops = ["RNN" if n.op_type in ("LSTM", "GRU") else n.op_type for n in body]
@@ -91,20 +112,28 @@ def lean_net(net: LoadedNet) -> LeanNet | None:
     assert mean is not None and std is not None and w is not None and r is not None
     assert m1 is not None and b1 is not None and m2 is not None and b2 is not None
     assert y_std is not None and y_mean is not None
-    gates_h = w.shape[1]
     if b is None:
-        b = np.zeros((1, 2 * gates_h))
-    w_fold = w / std[None, None, :]
-    b_fold = b.copy()
-    b_fold[0, :gates_h] -= w_fold[0] @ mean
-    m = (m1 @ m2) * y_std[None, :]
-    c = (b1 @ m2 + b2) * y_std + y_mean
+        b = np.zeros((1, 2 * w.shape[1]))
     attributes = {a.name: helper.get_attribute_value(a) for a in rnn.attribute}
+    return PlainLayers(rnn.op_type, attributes, mean, std, w, r, b, m1, b1, m2, b2, y_std, y_mean)
+
+
+def lean_net(net: LoadedNet) -> LeanNet | None:
+    """The folded form of ``net``'s streaming graph, or None if it is not the known pattern."""
+    p = plain_layers(net)
+    if p is None:
+        return None
+    gates_h = p.w.shape[1]
+    w_fold = p.w / p.x_std[None, None, :]
+    b_fold = p.b.copy()
+    b_fold[0, :gates_h] -= w_fold[0] @ p.x_mean
+    m = (p.fc1_w @ p.fc2_w) * p.y_std[None, :]
+    c = (p.fc1_b @ p.fc2_w + p.fc2_b) * p.y_std + p.y_mean
     return LeanNet(
-        rnn.op_type,
-        attributes,
+        p.op,
+        p.attributes,
         w_fold.astype(np.float32),
-        r.astype(np.float32),
+        p.r.astype(np.float32),
         b_fold.astype(np.float32),
         m.astype(np.float32),
         c.astype(np.float32),

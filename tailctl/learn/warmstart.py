@@ -1,0 +1,121 @@
+"""Where fine-tuning starts: a trained net read back as a trainable `SeqNet`.
+
+A lab's tail is not the twins the shipped nets learned on, and a worn tail drifts from the
+one that was recorded; `tailctl train NET --from DIR` starts from DIR's net instead of random
+weights, so a short recording (``tailctl record --sets 3``) adapts it. DIR is a run folder
+(its ``<name>.pt`` checkpoint: any recipe) or a models folder (an exported paper net, read
+back from its streaming ONNX graph; the graph's gate order and layouts are turned back into
+torch's, and the result is checked against the ONNX session before it is used).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from tailctl.learn.nets import TABLE_I, NetSpec, SeqNet
+from tailctl.learn.pipeline import load_checkpoint
+from tailctl.ppc.lean import PlainLayers, plain_layers
+from tailctl.ppc.metadata import MetadataError
+from tailctl.ppc.models import LoadedNet, ModelError, load_net
+
+#: ONNX gate blocks in torch's order: LSTM i,o,f,c → i,f,g,o; GRU z,r,h → r,z,n.
+TORCH_GATES = {"LSTM": (0, 2, 3, 1), "GRU": (1, 0, 2)}
+#: Agreement asked of the read-back net with the ONNX session, in output std.
+MATCH_STD = 1e-3
+
+
+class WarmStartError(MetadataError):
+    """The net to start from cannot be read (one line, naming the file)."""
+
+
+def _gates(a: np.ndarray, op: str) -> torch.Tensor:
+    """Reorder the gate blocks of a [G·H, …] array from the ONNX order to torch's."""
+    blocks = np.split(a, len(TORCH_GATES[op]), axis=0)
+    return torch.as_tensor(
+        np.concatenate([blocks[k] for k in TORCH_GATES[op]]), dtype=torch.float32
+    )
+
+
+def _from_layers(name: str, net: LoadedNet, layers: PlainLayers) -> SeqNet:
+    arch = net.meta.architecture
+    cell = "lstm" if layers.op == "LSTM" else "gru"
+    if layers.op == "GRU" and layers.attributes.get("linear_before_reset") != 1:
+        raise WarmStartError(f"{net.path}: a GRU without linear_before_reset is not torch's")
+    base = TABLE_I.get(name, TABLE_I["ik"])
+    spec = NetSpec(
+        hidden=int(arch["hidden"]),
+        fc1=int(arch["fc1"]),
+        lr=base.lr,
+        cell=cell,
+        dropout=float(arch.get("dropout", 0.5)),
+    )
+    seq = SeqNet(spec, layers.x_mean, layers.x_std, layers.y_mean, layers.y_std)
+    gh = layers.w.shape[1]
+    with torch.no_grad():
+        seq.rnn.weight_ih_l0.copy_(_gates(layers.w[0], layers.op))
+        seq.rnn.weight_hh_l0.copy_(_gates(layers.r[0], layers.op))
+        seq.rnn.bias_ih_l0.copy_(_gates(layers.b[0, :gh], layers.op))
+        seq.rnn.bias_hh_l0.copy_(_gates(layers.b[0, gh:], layers.op))
+        seq.fc1.weight.copy_(torch.as_tensor(layers.fc1_w.T, dtype=torch.float32))
+        seq.fc1.bias.copy_(torch.as_tensor(layers.fc1_b, dtype=torch.float32))
+        seq.fc2.weight.copy_(torch.as_tensor(layers.fc2_w.T, dtype=torch.float32))
+        seq.fc2.bias.copy_(torch.as_tensor(layers.fc2_b, dtype=torch.float32))
+    seq.eval()
+    return seq
+
+
+def _stream_onnx(net: LoadedNet, x: np.ndarray) -> np.ndarray:
+    """The exported net run tick by tick over x [T, F] from the zero state."""
+    names = net.meta.onnx["stream_inputs"]
+    states = [np.zeros(net.state_shape, dtype=np.float32) for _ in names[1:]]
+    out = []
+    for row in x.astype(np.float32):
+        y, *states = net.session.run(
+            None, dict(zip(names, [row[None, None], *states], strict=True))
+        )
+        out.append(y[0, 0])
+    return np.asarray(out, dtype=np.float64)
+
+
+def _check(net: LoadedNet, seq: SeqNet) -> None:
+    """Both run the same 200 ticks of inputs around the training range: they must agree."""
+    rng = np.random.default_rng(0)
+    mean, std = seq.x_mean.double().numpy(), seq.x_std.double().numpy()
+    x = mean + std * np.cumsum(rng.normal(0.0, 0.3, (200, len(mean))), axis=0) / 5.0
+    y_std = seq.y_std.double().numpy()
+    worst = float(np.max(np.abs(seq.run(x) - _stream_onnx(net, x)) / y_std))
+    if worst > MATCH_STD:
+        raise WarmStartError(
+            f"{net.path}: read back, the net differs from its ONNX graph by {worst:.2g} output "
+            f"std (> {MATCH_STD}): not the layout this reader knows"
+        )
+
+
+def from_models(directory: str | Path, name: str) -> SeqNet:
+    """The exported net ``name`` of a models folder as a `SeqNet` with the same weights."""
+    try:
+        net = load_net(directory, name)
+    except ModelError as exc:
+        raise WarmStartError(str(exc)) from exc
+    layers = plain_layers(net)
+    if layers is None:
+        raise WarmStartError(
+            f"{net.path}: not the paper net's graph (a front end or a linear path?); "
+            "fine-tune from the run folder that trained it (--from RUN, its .pt checkpoints)"
+        )
+    seq = _from_layers(name, net, layers)
+    _check(net, seq)
+    return seq
+
+
+def start_net(directory: str | Path, name: str) -> SeqNet:
+    """``directory/<name>.pt`` if there is one (a run folder), else its exported net."""
+    checkpoint = Path(directory) / f"{name}.pt"
+    if checkpoint.is_file():
+        return load_checkpoint(checkpoint)[0]
+    if not (Path(directory) / f"{name}.json").is_file():
+        raise WarmStartError(f"{directory}: neither {name}.pt nor {name}.json to start from")
+    return from_models(directory, name)

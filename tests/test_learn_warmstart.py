@@ -1,0 +1,130 @@
+"""Fine-tuning (`tailctl train NET --from DIR`): the shipped nets read back from their ONNX
+graphs compute what the graphs compute; training starts from them and keeps the start unless
+it does better; what cannot be started from is one line."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from tailctl.cli import main
+from tailctl.learn import warmstart
+from tailctl.learn.pipeline import load_checkpoint
+from tailctl.ppc.models import SHIPPED_MODELS, load_net
+
+
+def _sequence_onnx(name: str, x: np.ndarray) -> np.ndarray:
+    """The full-sequence export (a graph the reader never sees) over x [T, F]."""
+    net = load_net(SHIPPED_MODELS, name, form="sequence")
+    feeds = {i.name: np.zeros(net.state_shape, np.float32) for i in net.session.get_inputs()}
+    feeds["x"] = x.astype(np.float32)[None]
+    return net.session.run(["y"], feeds)[0][0].astype(np.float64)
+
+
+@pytest.mark.parametrize("name", ["fk", "ik", "ik_gru", "pcomp"])
+def test_a_shipped_net_read_back_computes_what_its_graph_does(name: str) -> None:
+    torch.set_num_threads(1)
+    seq = warmstart.from_models(SHIPPED_MODELS, name)
+    rng = np.random.default_rng(3)
+    mean, std = seq.x_mean.double().numpy(), seq.x_std.double().numpy()
+    x = mean + std * np.sin(np.outer(np.arange(300) / 50.0, rng.uniform(0.5, 3.0, len(mean))))
+    got, want = seq.run(x), _sequence_onnx(name, x)
+    assert np.max(np.abs(got - want) / seq.y_std.double().numpy()) < 1e-4
+    assert seq.spec.cell == ("gru" if name == "ik_gru" else "lstm")
+    assert np.ptp(want, axis=0).min() > 0  # a real response, not a constant
+
+
+def _tail_csv(path: Path, seed: int, seconds: float = 30.0) -> None:
+    """Ten smooth pressure channels around the shipped nets' range, a tip that follows them."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, seconds, 0.02)
+    p = 100.0 + 40.0 * np.sin(np.outer(t, rng.uniform(0.3, 1.2, 10)) + rng.uniform(0, 6, 10))
+    drive = (p[:, :5].mean(1) - p[:, 5:].mean(1), p[:, ::2].mean(1) - p[:, 1::2].mean(1))
+    tip = np.zeros((len(t), 2))
+    for i in range(1, len(t)):
+        tip[i] = 0.9 * tip[i - 1] + 0.1 * np.array(drive)[:, i] * 3.0
+    cols = [f"p{k}" for k in range(10)]
+    rows = [",".join(["t", *cols, "y", "z"])] + [
+        ",".join(f"{v:.4f}" for v in (ti, *pi, *yi)) for ti, pi, yi in zip(t, p, tip, strict=True)
+    ]
+    path.write_text("\n".join(rows) + "\n")
+
+
+def _csv_dataset(d: Path, writer, channels: int) -> Path:
+    files = []
+    for k in range(3):
+        writer(d / f"set{k}.csv", k)
+        files.append(str(d / f"set{k}.csv"))
+    out = d / "data.npz"
+    cols = ",".join(f"p{k}" for k in range(channels))
+    args = ["dataset", "build", "--csv", *files, "--out", str(out), "--test-sets", "1"]
+    assert main([*args, "--time-col", "t", "--pressure-cols", cols, "--tip-cols", "y,z"]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def tail_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return _csv_dataset(tmp_path_factory.mktemp("tail"), _tail_csv, 10)
+
+
+def test_fine_tuning_starts_from_the_shipped_net_and_keeps_it_unless_beaten(
+    tail_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = tmp_path / "run"
+    args = ["train", "fk", "--data", str(tail_data), "--run", str(run), "--threads", "1"]
+    assert main([*args, "--from", str(SHIPPED_MODELS), "--max-epochs", "3"]) == 0
+    printed = capsys.readouterr().out
+    start = re.search(r"fk epoch   0  the net fine-tuning starts from  val ([0-9.]+)", printed)
+    assert start is not None, printed
+    net, ck = load_checkpoint(run / "fk.pt")
+    assert (net.spec.hidden, net.spec.fc1) == (164, 70)  # the shipped sizes, not the recipe's
+    assert net.spec.lr == pytest.approx(0.015)
+    assert ck["history"]["best_val"] <= float(start.group(1)) + 1e-4
+    assert f"--from {SHIPPED_MODELS}" in ck["command"]
+    shipped = warmstart.from_models(SHIPPED_MODELS, "fk")
+    moved = max(
+        float((a - b).abs().max())
+        for a, b in zip(net.state_dict().values(), shipped.state_dict().values(), strict=True)
+        if a.numel()
+    )
+    if ck["history"]["best_epoch"] == 0:
+        assert moved == 0.0  # the start was kept: the very same weights
+    else:
+        assert moved > 0.0
+
+
+def _arm_csv(path: Path, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, 20.0, 0.02)
+    p = 1.0 + 0.3 * np.sin(np.outer(t, rng.uniform(0.2, 1.5, 3)))
+    rows = ["t,p0,p1,p2,y,z"] + [
+        ",".join(f"{v:.5f}" for v in (ti, *pi, pi[0] - pi[1], pi[2] ** 2))
+        for ti, pi in zip(t, p, strict=True)
+    ]
+    path.write_text("\n".join(rows) + "\n")
+
+
+def test_what_cannot_be_started_from_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    arm = _csv_dataset(tmp_path, _arm_csv, 3)
+    base = ["train", "fk", "--data", str(arm), "--threads", "1", "--max-epochs", "1"]
+    # 10-channel shipped nets on a 3-channel arm
+    assert main([*base, "--run", str(tmp_path / "a"), "--from", str(SHIPPED_MODELS)]) != 0
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "maps 10 → 2 features, this data set 3 → 2" in err, err
+    # a net with the play front end and linear path exports as another graph: its run folder
+    run, models = tmp_path / "run", tmp_path / "models"
+    assert main([*base, "--run", str(run), "--hidden", "8", "--fc1", "8"]) == 0
+    assert main(["export", "fk", "--run", str(run), "--out", str(models)]) == 0
+    capsys.readouterr()
+    assert main([*base, "--run", str(tmp_path / "b"), "--from", str(models)]) != 0
+    err = capsys.readouterr().err.strip()
+    assert "not the paper net's graph" in err and "--from RUN" in err, err
+    assert main([*base, "--run", str(tmp_path / "c"), "--from", str(run)]) == 0
+    assert main([*base, "--run", str(tmp_path / "d"), "--from", str(tmp_path / "none")]) != 0
+    assert "neither fk.pt nor fk.json" in capsys.readouterr().err
