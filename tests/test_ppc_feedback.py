@@ -238,3 +238,17 @@ def test_the_config_offers_exactly_the_settings_the_feedback_knows() -> None:
 
     (field,) = [f for f in dataclasses.fields(Config().ppc) if f.name == "feedback"]
     assert tuple(field.metadata["choices"]) == SETTINGS
+
+
+def test_eval_can_run_on_the_tail_record_recorded() -> None:
+    """`eval --sim --tail SEED` scores the tail `record --sim --tail SEED` recorded (the one a
+    lab fine-tuned on): the same parameters, and the suite's rows say which tail."""
+    from tailctl.evaluation import evaluate
+    from tailctl.learn.acquire import twin_params
+
+    assert evaluate.twin_params("tail-7") == twin_params(False, 0, 0, tail=7)
+    assert evaluate.twin_params("tail-7") != evaluate.twin_params("held-out")
+    tails = {item.tail for item in evaluate.suite(held_out="tail-7")}
+    assert tails == {"default", "tail-7"}
+    with pytest.raises(ValueError, match="default, held-out or tail-SEED"):
+        evaluate.twin_params("tail-seven")

@@ -73,7 +73,8 @@ def _eval(args: argparse.Namespace) -> int:
             )
 
     try:
-        runs = evaluate.run_suite(models, cfg, _speeds(args.speeds), args.loops, progress)
+        held_out = "held-out" if args.tail is None else f"tail-{args.tail}"
+        runs = evaluate.run_suite(models, cfg, _speeds(args.speeds), args.loops, progress, held_out)
     except (ModelError, PipelineError) as exc:
         print(f"tailctl: eval: {exc}", file=sys.stderr)
         return EXIT_FAULT
@@ -217,6 +218,13 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     )
     ev.add_argument("--rates", default="2.6,10.4,20.8", help="--coordinated torso rates, °/s")
     ev.add_argument("--cycles", type=int, default=3, help="--coordinated torso cycles")
+    ev.add_argument(
+        "--tail",
+        type=int,
+        metavar="SEED",
+        help="--sim: the closed-loop rows off the default twin run on the tail that "
+        "`record --sim --tail SEED` records (e.g. the one fine-tuned on), not the held-out one",
+    )
     ev.set_defaults(func=_eval)
     needs_extra(ev, "sim")  # the report's plots, and the twin for --sim
 

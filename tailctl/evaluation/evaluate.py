@@ -233,14 +233,18 @@ HELD_OUT_SEED = 20_261_216
 
 
 def twin_params(tail: str) -> TwinParams:
-    """The default twin, or the held-out one."""
-    from tailctl.sim.params import Randomisation, TwinParams, randomised
+    """The default twin, the held-out one, or ``tail-SEED``: the tail that
+    `tailctl record --sim --tail SEED` records (a lab's one tail, fine-tuned on)."""
+    from tailctl.sim.params import Randomisation, TwinParams, randomised, seeded_tail
 
     if tail == "default":
         return TwinParams()
     if tail == "held-out":
         return randomised(TwinParams(), np.random.default_rng(HELD_OUT_SEED), Randomisation())
-    raise ValueError(f"unknown tail {tail!r}: default or held-out")
+    seed = tail.removeprefix("tail-")
+    if tail.startswith("tail-") and seed.isdigit():
+        return seeded_tail(int(seed))
+    raise ValueError(f"unknown tail {tail!r}: default, held-out or tail-SEED")
 
 
 # ------------------------------------------------------------------------------- suite
@@ -263,11 +267,15 @@ class Item:
 
 
 def suite(
-    speeds: tuple[float, ...] = SPEEDS, loops: int = 3, default_mode: str = "ppc-ahead"
+    speeds: tuple[float, ...] = SPEEDS,
+    loops: int = 3,
+    default_mode: str = "ppc-ahead",
+    held_out: str = "held-out",
 ) -> Iterator[Item]:
     """The whole evaluation, in report order: every mode open loop (the paper's Table III and
     the baselines), then the default mode with feedback from the FK estimate and from mocap,
-    on the default twin and on a held-out tail."""
+    on the default twin and on a tail no training set had (``held_out``: see
+    `twin_params`)."""
     for shape in NON_STATIC:
         for speed in speeds:
             case = Case(shape, speed, loops)
@@ -284,7 +292,7 @@ def suite(
                 Case(shape, 2 * (SWEEPS[shape][2] - SWEEPS[shape][1]) / SWEEP_PERIOD_S, loops), mode
             )
     shaped = [Case(shape, speed, loops) for shape in NON_STATIC for speed in speeds] + qs
-    for tail in TAILS:
+    for tail in ("default", held_out):
         for case in shaped:
             for feedback in FEEDBACK:
                 if tail == "default" and feedback == "off":
@@ -292,9 +300,8 @@ def suite(
                 yield Item(case, default_mode, feedback=feedback, tail=tail)
 
 
-#: Closed-loop feedback variants and twin tails of the evaluation.
+#: Closed-loop feedback variants of the evaluation.
 FEEDBACK = SOURCES
-TAILS = ("default", "held-out")
 
 
 def run_suite(
@@ -303,6 +310,7 @@ def run_suite(
     speeds: tuple[float, ...] = SPEEDS,
     loops: int = 3,
     progress: Callable[[Run], None] | None = None,
+    held_out: str = "held-out",
 ) -> list[Run]:
     """FK-sim for every open-loop case on the default tail; closed loop for every item too
     when ``cfg`` is given (``--sim``).
@@ -311,7 +319,7 @@ def run_suite(
     """
     runs: list[Run] = []
     default_mode = (cfg or Config()).ppc.mode
-    for item in suite(speeds, loops, default_mode):
+    for item in suite(speeds, loops, default_mode, held_out):
         if models.why_not(item.mode, item.ik) is not None:
             continue
         here = []

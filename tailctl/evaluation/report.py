@@ -47,7 +47,8 @@ def feedback_summary(runs: Sequence[Run]) -> list[dict[str, Any]]:
     quasi-static apart (the acceptance figures of the closed loop)."""
     modes = {r.mode for r in runs if r.feedback != "off"}
     out = []
-    for tail in ("default", "held-out"):
+    tails = sorted({r.tail for r in runs}, key=lambda t: (t != "default", t))
+    for tail in tails:
         for feedback in SOURCES:
             for kind, shapes in (("non-static", NON_STATIC), ("quasi-static", QUASI_STATIC)):
                 got = [

@@ -31,7 +31,7 @@ from tailctl.control.safety import Command
 from tailctl.daemon import Daemon, LockStep, Runtime, TickRecord, recording_header
 from tailctl.hal.rig import open_hardware
 from tailctl.learn.protocol import Schedule
-from tailctl.sim.params import Randomisation, TwinParams, randomised
+from tailctl.sim.params import Randomisation, TwinParams, randomised, seeded_tail
 from tailctl.telemetry.recorder import Recorder, is_recording
 
 Progress = Callable[[int, int], None]
@@ -56,7 +56,7 @@ def twin_params(
     tail for every set (a held-out tail, as one lab records its one tail), then
     ``overrides`` (TwinParams fields, e.g. a high ``hysteresis_scale``)."""
     if tail is not None:
-        params = randomised(TwinParams(), np.random.default_rng([tail, 1234]), Randomisation())
+        params = seeded_tail(tail)
     elif randomise:
         params = randomised(TwinParams(), np.random.default_rng([seed, index, 99]), Randomisation())
     else:

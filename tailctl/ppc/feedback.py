@@ -21,7 +21,7 @@ measured pressures (on the quadruped). The estimate cannot see the nets' own mod
 while mocap runs the difference mocap − estimate is tracked, and the estimate is corrected by
 it after mocap drops out: the hand-over keeps what mocap taught instead of jumping.
 
-Pure numpy, a few small matrix products a tick; the daemon's limits still clamp every
+Scalar arithmetic, a few 3-vector products a tick; the daemon's limits still clamp every
 set-point, and the correction itself is bounded (`FeedbackTuning.max_mm`).
 """
 
@@ -76,23 +76,22 @@ class TipFeedback:
         self._jump_ticks = max(1, round(JUMP_WINDOW_S / period_s))
         self.mocap_accepted = 0
         self.mocap_dropped: dict[str, int] = {"non-finite": 0, "workspace": 0, "jump": 0}
-        self._prior = np.zeros((3, 2))
-        self._prior[0, 0] = self._prior[1, 1] = 1.0
-        self.theta = self._prior.copy()
-        self._t = self.theta.ravel().tolist()  # the same, as floats for `aim`
-        self.cov = np.eye(3) * self.tuning.prior
-        self._q = np.eye(3) * self.tuning.process
+        # Plain floats, not numpy: a handful of 3-vector products a tick cost several times
+        # less as scalar arithmetic (`tailctl bench ppc`: the feedback's share of the tick).
+        # theta, row-major 3 × 2: rows the regressors (c_y, c_z, 1), columns the outputs.
+        self._t = [1.0, 0.0, 0.0, 1.0, 0.0, 0.0]
+        p0 = self.tuning.prior
+        self._cov = [p0, 0.0, 0.0, 0.0, p0, 0.0, 0.0, 0.0, p0]  # row-major 3 × 3
         self._keep = 1.0 - self.tuning.leak
-        self._pull = self._prior * self.tuning.leak
-        self._aims = np.zeros((_HISTORY, 3))  # regressor rows by aim tick
-        self._aimed = np.full(_HISTORY, -1, dtype=np.int64)  # which tick each row is for
-        self._clipped = np.zeros(_HISTORY, dtype=bool)
-        self._est = np.zeros((_HISTORY, 2))
-        self._est_tick = np.full(_HISTORY, -1, dtype=np.int64)
+        self._aims: list[tuple[float, float]] = [(0.0, 0.0)] * _HISTORY  # by aim tick
+        self._aimed = [-1] * _HISTORY  # which tick each row is for
+        self._clipped = [False] * _HISTORY
+        self._est: list[tuple[float, float]] = [(0.0, 0.0)] * _HISTORY
+        self._est_tick = [-1] * _HISTORY
         self._mocap_at = -(1 << 62)  # tick of arrival of the last accepted frame
         self._now = 0  # the newest tick seen
-        self._mocap_last = np.zeros(2)
-        self._offset = np.zeros(2)  # mocap − estimate, for the hand-over
+        self._mocap_last = (0.0, 0.0)
+        self._offset = (0.0, 0.0)  # mocap − estimate, for the hand-over
 
     # ------------------------------------------------------------------ aiming
 
@@ -110,8 +109,8 @@ class TipFeedback:
 
     def reset(self) -> None:
         """A pause or a gap: the aims no longer continue; what was learned of the tail stays."""
-        self._aimed.fill(-1)
-        self._est_tick.fill(-1)
+        self._aimed = [-1] * _HISTORY
+        self._est_tick = [-1] * _HISTORY
 
     def aim(self, tick: int, target: np.ndarray) -> np.ndarray:
         """The corrected target for the aim at ``tick`` (the tick the tip should be there).
@@ -133,7 +132,7 @@ class TipFeedback:
                 k = self.tuning.max_mm / size
                 cy, cz = ty + (cy - ty) * k, tz + (cz - tz) * k
         row = tick % _HISTORY
-        self._aims[row] = (cy / _SCALE, cz / _SCALE, 1.0)
+        self._aims[row] = (cy / _SCALE, cz / _SCALE)
         self._aimed[row] = tick
         self._clipped[row] = False
         return np.array((cy, cz))
@@ -149,59 +148,85 @@ class TipFeedback:
         """The FK estimate for ``tick`` (the current tick); learns from it unless mocap is in
         effect."""
         self._now = tick
-        row = tick % _HISTORY
-        if not (math.isfinite(estimate[0]) and math.isfinite(estimate[1])):
+        ey, ez = float(estimate[0]), float(estimate[1])
+        if not (math.isfinite(ey) and math.isfinite(ez)):
             return
-        self._est[row] = estimate
+        row = tick % _HISTORY
+        self._est[row] = (ey, ez)
         self._est_tick[row] = tick
         if self.source == "estimate":
-            self._learn(tick, estimate + self._offset)
+            self._learn(tick, ey + self._offset[0], ez + self._offset[1])
 
     def mocap(self, tick: int, yz: np.ndarray, now: int) -> None:
         """A mocap frame of the tip as it was at ``tick`` (arrival minus latency), arriving
         at tick ``now``. Implausible frames are dropped and counted."""
         self._now = max(self._now, now)
-        yz = np.asarray(yz, dtype=np.float64)
-        if not np.isfinite(yz).all():
+        y, z = float(yz[0]), float(yz[1])
+        if not (math.isfinite(y) and math.isfinite(z)):
             self.mocap_dropped["non-finite"] += 1
             return
-        if math.hypot(yz[0], yz[1]) > self.tuning.workspace_mm:
+        if math.hypot(y, z) > self.tuning.workspace_mm:
             self.mocap_dropped["workspace"] += 1
             return
         recent = now - self._mocap_at <= self._jump_ticks
-        if recent and math.hypot(*(yz - self._mocap_last)) > MAX_JUMP_MM:
+        last = self._mocap_last
+        if recent and math.hypot(y - last[0], z - last[1]) > MAX_JUMP_MM:
             self.mocap_dropped["jump"] += 1
             return
         self.mocap_accepted += 1
-        self._mocap_at, self._mocap_last = now, yz
+        self._mocap_at, self._mocap_last = now, (y, z)
         row = tick % _HISTORY
         if self._est_tick[row] == tick:
-            self._offset += self.tuning.handover * (yz - self._est[row] - self._offset)
+            (ey, ez), (oy, oz), h = self._est[row], self._offset, self.tuning.handover
+            self._offset = (oy + h * (y - ey - oy), oz + h * (z - ez - oz))
         if self.setting in ("auto", "mocap"):
-            self._learn(tick, yz)
+            self._learn(tick, y, z)
 
-    def _learn(self, tick: int, y: np.ndarray) -> None:
+    def _learn(self, tick: int, y: float, z: float) -> None:
+        """One Kalman step of theta on the pair (aim at ``tick``, tip (y, z))."""
         row = tick % _HISTORY
         if self._aimed[row] != tick or self._clipped[row]:
             return  # no aim for that tick (a gap, too long ago), or one the tail could not follow
-        phi = self._aims[row]
-        cov_phi = self.cov @ phi
-        gain = cov_phi * (1.0 / (self.tuning.noise + float(phi @ cov_phi)))
-        theta = self.theta
-        theta += gain[:, None] * (y * (1.0 / _SCALE) - phi @ theta)
-        # Towards the prior: A ← A + leak (I − A), the other terms towards zero.
-        theta *= self._keep
-        theta += self._pull
-        self.cov -= gain[:, None] * cov_phi
-        self.cov += self._q
-        self._t = theta.ravel().tolist()
+        f0, f1 = self._aims[row]  # the regressor is (f0, f1, 1)
+        c = self._cov
+        k0 = c[0] * f0 + c[1] * f1 + c[2]  # cov · phi
+        k1 = c[3] * f0 + c[4] * f1 + c[5]
+        k2 = c[6] * f0 + c[7] * f1 + c[8]
+        inv = 1.0 / (self.tuning.noise + f0 * k0 + f1 * k1 + k2)
+        g0, g1, g2 = k0 * inv, k1 * inv, k2 * inv  # the gain
+        t00, t01, t10, t11, t20, t21 = self._t
+        ey = y / _SCALE - (f0 * t00 + f1 * t10 + t20)
+        ez = z / _SCALE - (f0 * t01 + f1 * t11 + t21)
+        # The update, then towards the prior: A ← A + leak (I − A), the offsets towards zero.
+        keep, leak = self._keep, self.tuning.leak
+        self._t = [
+            (t00 + g0 * ey) * keep + leak,
+            (t01 + g0 * ez) * keep,
+            (t10 + g1 * ey) * keep,
+            (t11 + g1 * ez) * keep + leak,
+            (t20 + g2 * ey) * keep,
+            (t21 + g2 * ez) * keep,
+        ]
+        q = self.tuning.process
+        self._cov = [
+            c[0] - g0 * k0 + q,
+            c[1] - g0 * k1,
+            c[2] - g0 * k2,
+            c[3] - g1 * k0,
+            c[4] - g1 * k1 + q,
+            c[5] - g1 * k2,
+            c[6] - g2 * k0,
+            c[7] - g2 * k1,
+            c[8] - g2 * k2 + q,
+        ]
 
     def figures(self) -> dict[str, object]:
         """For `tailctl status`: the model and the mocap counts."""
+        t00, t01, t10, t11, t20, t21 = self._t
         return {
-            "gain": np.round(self.theta[0:2].T, 3).tolist(),
-            "offset_mm": np.round(self.theta[2] * _SCALE, 2).tolist(),
-            "handover_mm": np.round(self._offset, 2).tolist(),
+            "gain": [[round(t00, 3), round(t10, 3)], [round(t01, 3), round(t11, 3)]],
+            "offset_mm": [round(t20 * _SCALE, 2), round(t21 * _SCALE, 2)],
+            "handover_mm": [round(v, 2) for v in self._offset],
             "mocap_accepted": self.mocap_accepted,
             "mocap_dropped": dict(self.mocap_dropped),
         }

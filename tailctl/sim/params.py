@@ -146,3 +146,9 @@ def randomised(base: TwinParams, rng: np.random.Generator, spread: Randomisation
         valve_close_delay_s=base.valve_close_delay_s * dead,
         supply_kpa=base.supply_kpa + float(rng.uniform(-spread.supply_kpa, spread.supply_kpa)),
     )
+
+
+def seeded_tail(seed: int) -> TwinParams:
+    """One randomised tail drawn from ``seed``: what `tailctl record --sim --tail SEED`
+    records every set on, and `tailctl eval --sim --tail SEED` runs closed loop on."""
+    return randomised(TwinParams(), np.random.default_rng([seed, 1234]), Randomisation())
