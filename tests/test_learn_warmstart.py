@@ -85,16 +85,21 @@ def test_fine_tuning_starts_from_the_shipped_net_and_keeps_it_unless_beaten(
     assert net.spec.lr == pytest.approx(0.015)
     assert ck["history"]["best_val"] <= float(start.group(1)) + 1e-4
     assert f"--from {SHIPPED_MODELS}" in ck["command"]
-    shipped = warmstart.from_models(SHIPPED_MODELS, "fk")
-    moved = max(
-        float((a - b).abs().max())
-        for a, b in zip(net.state_dict().values(), shipped.state_dict().values(), strict=True)
-        if a.numel()
+    refit = re.search(
+        r"read-out refitted to this data  val ([0-9.]+)  \((kept|not better)", printed
     )
-    if ck["history"]["best_epoch"] == 0:
-        assert moved == 0.0  # the start was kept: the very same weights
+    assert refit is not None, printed
+    if refit.group(2) == "kept":  # a better read-out (FC2 refitted) is the new start
+        assert float(refit.group(1)) < float(start.group(1))
+    shipped = warmstart.from_models(SHIPPED_MODELS, "fk").state_dict()
+    moved = {
+        k: float((v - shipped[k]).abs().max()) for k, v in net.state_dict().items() if v.numel()
+    }
+    if ck["history"]["best_epoch"] == 0:  # no epoch beat the start: it is what was kept
+        assert all(v == 0.0 for k, v in moved.items() if not k.startswith("fc2."))
+        assert (max(moved["fc2.weight"], moved["fc2.bias"]) > 0) == (refit.group(2) == "kept")
     else:
-        assert moved > 0.0
+        assert max(moved.values()) > 0.0
 
 
 def _arm_csv(path: Path, seed: int) -> None:

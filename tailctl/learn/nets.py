@@ -192,6 +192,36 @@ class SeqNet(nn.Module):
         self.fc2.weight.zero_()
         self.fc2.bias.zero_()
 
+    @torch.no_grad()
+    def refit_output(self, seqs: list[tuple[np.ndarray, np.ndarray]], alpha: float = 1e-3) -> None:
+        """FC2 at the ridge solution on FC1's outputs over these sequences (each run from the
+        zero state), the rest as it is: the data-efficient first step of fine-tuning, since a
+        trained net's features mostly still hold on a sibling tail while its read-out does not.
+        The paper net only (no linear path)."""
+        assert self.linear is None
+        self.eval()
+        n = self.spec.fc1 + 1
+        gram = torch.zeros(n, n, dtype=torch.float64)
+        cross = torch.zeros(n, self.n_out, dtype=torch.float64)
+        count = 0
+        for x, y in seqs:
+            xn = self.normalise_x(torch.as_tensor(x, dtype=torch.float32)[None])
+            state = self.zero_state(1)
+            if self.spec.cell == "lstm":
+                out, _ = self.rnn(xn, state)
+            else:
+                out, _ = self.rnn(xn, state[0])
+            z = self.fc1(out)[0].double()
+            a = torch.cat([z, torch.ones(len(z), 1, dtype=torch.float64)], 1)
+            gram += a.T @ a
+            cross += a.T @ self.normalise_y(torch.as_tensor(y, dtype=torch.float32)).double()
+            count += len(z)
+        reg = alpha * count * torch.eye(n, dtype=torch.float64)
+        reg[-1, -1] = 0.0
+        w = torch.linalg.solve(gram + reg, cross)
+        self.fc2.weight.copy_(w[:-1].T.float())
+        self.fc2.bias.copy_(w[-1].float())
+
     def _cell_inputs(self, xn: Tensor) -> Tensor:
         """Cell inputs [1, T, F + P] of one normalised sequence [1, T, F] from the zero state."""
         if self.n_play == 0:

@@ -135,6 +135,19 @@ def fit(
     elif cfg.keep_start:
         hist.best_val = stream_mse(net, val, val_from)
         log(f"{label} epoch   0  the net fine-tuning starts from  val {hist.best_val:.4f}")
+        if net.linear is None:
+            kept = {k: v.clone() for k, v in net.state_dict().items()}
+            net.refit_output(list(train))
+            refit = stream_mse(net, val, val_from)
+            better = refit < hist.best_val
+            log(
+                f"{label} epoch   0  read-out refitted to this data  val {refit:.4f}"
+                + ("  (kept)" if better else "  (not better: the start stays)")
+            )
+            if better:
+                hist.best_val = refit
+            else:
+                net.load_state_dict(kept)
     best_state = {k: v.clone() for k, v in net.state_dict().items()}
     t_start = time.monotonic()
     # Each row carries the play state it starts from, so a stream cut anywhere inherits the
