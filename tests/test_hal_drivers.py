@@ -213,3 +213,17 @@ def test_refresh_rewrites_unchanged_latches() -> None:
     bus.detach(0x21)
     with pytest.raises(ExpanderError, match="0x21"):
         bank.write(bank.states, refresh=True)
+
+
+def test_a_mock_history_keeps_its_newest_entries_and_stays_bounded() -> None:
+    """A daemon on the twin runs for hours: the histories must not grow without end."""
+    from tailctl.hal.mock import KEPT
+
+    bus = MockI2CBus()
+    bus.attach(MockPCF8575(0x20))
+    for i in range(2 * KEPT + 10):
+        bus.write(0x20, bytes((i & 0xFF, 0xFF)))
+    assert KEPT <= len(bus.history) < 2 * KEPT
+    assert len(bus.chips[0x20].history) < 2 * KEPT
+    newest = [data for _, _, data in bus.history[-3:]]
+    assert newest == [bytes(((2 * KEPT + k) & 0xFF, 0xFF)) for k in (7, 8, 9)]

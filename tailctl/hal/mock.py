@@ -1,8 +1,10 @@
 """Byte-accurate emulations of the PCF8575 and AD7606 behind mock I²C and SPI buses.
 
 Mocks are instance-scoped (no class-level registries) and keep timestamped histories, so a
-test asserts on exactly the bytes a driver sent. The digital twin in `tailctl.sim` reads the
-expanders' latches and drives the ADCs' input volts through the same objects.
+test asserts on exactly the bytes a driver sent; a history keeps its newest `KEPT` entries,
+so a daemon on the twin (`tailctl run --sim`) does not grow for as long as it runs. The
+digital twin in `tailctl.sim` reads the expanders' latches and drives the ADCs' input volts
+through the same objects.
 """
 
 from __future__ import annotations
@@ -13,12 +15,27 @@ import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 import numpy as np
 
 from tailctl.hal.imu import Attitude, angle_packet
 
 Clock = Callable[[], float]
+T = TypeVar("T")
+
+#: Entries a history keeps: 1000 s of valve writes at 50 Hz, a few MB.
+KEPT = 50_000
+
+
+class Journal(list[T]):
+    """A list that forgets its oldest entries beyond `KEPT` (trimmed in batches, so an
+    append stays O(1) amortised); otherwise a plain list for the tests that read it."""
+
+    def append(self, item: T) -> None:
+        super().append(item)
+        if len(self) >= 2 * KEPT:
+            del self[:-KEPT]
 
 
 def _nack(bus_number: int, address: int) -> OSError:
@@ -61,7 +78,7 @@ class MockPCF8575:
         self.external_low = 0x0000
         # Pins driven from outside (an ADC's BUSY output): pin → level now.
         self.drivers: dict[int, Callable[[], bool]] = {}
-        self.history: list[tuple[float, int]] = []
+        self.history: Journal[tuple[float, int]] = Journal()
         self.on_change: list[Callable[[int, int], None]] = []
         self._clock = clock
 
@@ -106,7 +123,7 @@ class MockI2CBus:
         self.bus_number = bus_number
         self.chips: dict[int, MockPCF8575] = {}
         self.faults = FaultPlan()
-        self.history: list[tuple[float, int, bytes]] = []
+        self.history: Journal[tuple[float, int, bytes]] = Journal()
         self.closed = False
         self._clock = clock
 
@@ -218,7 +235,7 @@ class MockSPIBus:
     chip_select: int
     chip: MockAD7606 | None
     faults: FaultPlan = field(default_factory=FaultPlan)
-    transfers: list[tuple[float, bytes]] = field(default_factory=list)
+    transfers: Journal[tuple[float, bytes]] = field(default_factory=Journal)
     clock: Clock = time.monotonic
     closed: bool = False
 
@@ -247,7 +264,7 @@ class MockLine:
         self, on_rising: Callable[[], None] | None = None, source: Callable[[], bool] | None = None
     ) -> None:
         self.level = False
-        self.history: list[bool] = []
+        self.history: Journal[bool] = Journal()
         self._on_rising = on_rising
         self._source = source
 
