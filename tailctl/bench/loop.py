@@ -213,7 +213,8 @@ def bench_loop(
 
     def on_tick(record: TickRecord) -> None:
         publish(record)
-        deadlines.append(record.t)
+        if viz_client:
+            deadlines.append(record.t)
         applied = record.applied
         if applied is not None and applied is not last_applied[0]:
             last_applied[0] = applied

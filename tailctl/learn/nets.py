@@ -170,25 +170,16 @@ class SeqNet(nn.Module):
         assert self.linear is not None
         taps = self.spec.taps
         n_feat = self.n_in + self.n_play
-        gram = torch.zeros(n_feat * taps + 1, n_feat * taps + 1, dtype=torch.float64)
-        cross = torch.zeros(n_feat * taps + 1, self.n_out, dtype=torch.float64)
-        count = 0
-        for x, y in seqs:
-            xn = self.normalise_x(torch.as_tensor(x, dtype=torch.float32)[None])
-            inp = self._cell_inputs(xn)
-            ext = torch.cat([torch.zeros(1, taps - 1, n_feat), inp], 1)[0].double()
+
+        def window(x: np.ndarray) -> Tensor:
+            inp = self._cell_inputs(self.normalise_x(torch.as_tensor(x, dtype=torch.float32)[None]))
+            ext = torch.cat([torch.zeros(1, taps - 1, n_feat), inp], 1)[0]
             # Row t: the window oldest first, tick-major — the layout of the linear weight.
-            a = ext.unfold(0, taps, 1).transpose(1, 2).reshape(len(x), -1)
-            a = torch.cat([a, torch.ones(len(x), 1, dtype=torch.float64)], 1)
-            yn = self.normalise_y(torch.as_tensor(y, dtype=torch.float32)).double()
-            gram += a.T @ a
-            cross += a.T @ yn
-            count += len(x)
-        reg = alpha * count * torch.eye(len(gram), dtype=torch.float64)
-        reg[-1, -1] = 0.0
-        w = torch.linalg.solve(gram + reg, cross)
-        self.linear.weight.copy_(w[:-1].T.float())
-        self.linear.bias.copy_(w[-1].float())
+            return ext.unfold(0, taps, 1).transpose(1, 2).reshape(len(x), -1)
+
+        w, b = self._ridge([(window(x), y) for x, y in seqs], alpha)
+        self.linear.weight.copy_(w)
+        self.linear.bias.copy_(b)
         self.fc2.weight.zero_()
         self.fc2.bias.zero_()
 
@@ -200,27 +191,33 @@ class SeqNet(nn.Module):
         The paper net only (no linear path)."""
         assert self.linear is None
         self.eval()
-        n = self.spec.fc1 + 1
+
+        def fc1_outputs(x: np.ndarray) -> Tensor:
+            xn = self.normalise_x(torch.as_tensor(x, dtype=torch.float32)[None])
+            h0 = self.zero_state(1)
+            out, _ = self.rnn(xn, h0 if self.spec.cell == "lstm" else h0[0])
+            return self.fc1(out)[0]
+
+        w, b = self._ridge([(fc1_outputs(x), y) for x, y in seqs], alpha)
+        self.fc2.weight.copy_(w)
+        self.fc2.bias.copy_(b)
+
+    def _ridge(self, rows: list[tuple[Tensor, np.ndarray]], alpha: float) -> tuple[Tensor, Tensor]:
+        """(weight [O, N], bias [O]) of the ridge fit from features [T, N] to each sequence's
+        normalised outputs, the penalty ``alpha`` per sample on the weights, not the bias."""
+        n = rows[0][0].shape[1] + 1
         gram = torch.zeros(n, n, dtype=torch.float64)
         cross = torch.zeros(n, self.n_out, dtype=torch.float64)
         count = 0
-        for x, y in seqs:
-            xn = self.normalise_x(torch.as_tensor(x, dtype=torch.float32)[None])
-            state = self.zero_state(1)
-            if self.spec.cell == "lstm":
-                out, _ = self.rnn(xn, state)
-            else:
-                out, _ = self.rnn(xn, state[0])
-            z = self.fc1(out)[0].double()
-            a = torch.cat([z, torch.ones(len(z), 1, dtype=torch.float64)], 1)
+        for features, y in rows:
+            a = torch.cat([features.double(), torch.ones(len(features), 1, dtype=torch.float64)], 1)
             gram += a.T @ a
             cross += a.T @ self.normalise_y(torch.as_tensor(y, dtype=torch.float32)).double()
-            count += len(z)
+            count += len(features)
         reg = alpha * count * torch.eye(n, dtype=torch.float64)
         reg[-1, -1] = 0.0
         w = torch.linalg.solve(gram + reg, cross)
-        self.fc2.weight.copy_(w[:-1].T.float())
-        self.fc2.bias.copy_(w[-1].float())
+        return w[:-1].T.float(), w[-1].float()
 
     def _cell_inputs(self, xn: Tensor) -> Tensor:
         """Cell inputs [1, T, F + P] of one normalised sequence [1, T, F] from the zero state."""

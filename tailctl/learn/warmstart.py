@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from tailctl.learn.export import run_stream
 from tailctl.learn.nets import TABLE_I, NetSpec, SeqNet
 from tailctl.learn.pipeline import load_checkpoint
 from tailctl.ppc.lean import PlainLayers, plain_layers
@@ -67,26 +68,14 @@ def _from_layers(name: str, net: LoadedNet, layers: PlainLayers) -> SeqNet:
     return seq
 
 
-def _stream_onnx(net: LoadedNet, x: np.ndarray) -> np.ndarray:
-    """The exported net run tick by tick over x [T, F] from the zero state."""
-    names = net.meta.onnx["stream_inputs"]
-    states = [np.zeros(net.state_shape, dtype=np.float32) for _ in names[1:]]
-    out = []
-    for row in x.astype(np.float32):
-        y, *states = net.session.run(
-            None, dict(zip(names, [row[None, None], *states], strict=True))
-        )
-        out.append(y[0, 0])
-    return np.asarray(out, dtype=np.float64)
-
-
 def _check(net: LoadedNet, seq: SeqNet) -> None:
     """Both run the same 200 ticks of inputs around the training range: they must agree."""
     rng = np.random.default_rng(0)
     mean, std = seq.x_mean.double().numpy(), seq.x_std.double().numpy()
     x = mean + std * np.cumsum(rng.normal(0.0, 0.3, (200, len(mean))), axis=0) / 5.0
     y_std = seq.y_std.double().numpy()
-    worst = float(np.max(np.abs(seq.run(x) - _stream_onnx(net, x)) / y_std))
+    exported = run_stream(net.session, x, net.state_shape[-1])
+    worst = float(np.max(np.abs(seq.run(x) - exported) / y_std))
     if worst > MATCH_STD:
         raise WarmStartError(
             f"{net.path}: read back, the net differs from its ONNX graph by {worst:.2g} output "

@@ -219,7 +219,7 @@ class FoxgloveServer:
                 stamp = struct.pack("<Q", self.clock.ns(float(row["t"])))
                 text = channels.stamp_text(row) if source is rows else ""
                 for topic, targets in todo:
-                    body = stamp + topic.encode(row, text).encode()
+                    body = stamp + channels.encode(topic, row, text)
                     for batch, head in targets:
                         batch.append(frame(OP_BINARY, head + body))
         for client, frames in batches.items():
