@@ -146,7 +146,8 @@ def export_net(
 def export_set(
     directory: Path, sizes: dict[str, tuple[int, int]] | None = None, seed: int = 0
 ) -> Path:
-    """The five standard nets (tiny unless ``sizes`` says otherwise) into ``directory``."""
+    """The standard nets, the estimator among them (tiny unless ``sizes`` says otherwise), into
+    ``directory``."""
     directory.mkdir(parents=True, exist_ok=True)
     sizes = sizes or {}
     for k, name in enumerate(md.NAMES):
@@ -162,4 +163,5 @@ TABLE_I = {
     "ikp": (160, 196),
     "pcomp": (128, 64),
     "ik_gru": (160, 196),
+    "estimator": (164, 70),
 }

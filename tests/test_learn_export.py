@@ -33,7 +33,7 @@ def _synthetic(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray
 def small_fk():
     rng = np.random.default_rng(0)
     x, y = _synthetic(1200, rng)
-    spec = dataclasses.replace(DEFAULT["fk"], hidden=12, fc1=10)  # with the play front end
+    spec = dataclasses.replace(DEFAULT["estimator"], hidden=12, fc1=10)  # with the play front end
     torch.manual_seed(0)
     net = build("fk", x, y, spec)
     fit(
@@ -86,9 +86,9 @@ def test_metadata_describes_the_graph_and_the_runtime_accepts_it(exported):
     loaded = load_net(out, "fk")
     # 12 LSTM units and the linear path's taps − 1 past cell inputs (each the 10 pressures
     # and a play operator per half-width on each).
-    spec = DEFAULT["fk"]
+    spec = DEFAULT["estimator"]
     assert loaded.state_shape == (1, 1, 12 + (spec.taps - 1) * 10 * (1 + len(spec.play)))
-    assert back.architecture["play"] == list(DEFAULT["fk"].play)
+    assert back.architecture["play"] == list(DEFAULT["estimator"].play)
 
 
 def test_corrupted_metadata_is_rejected_with_the_file_name(exported, tmp_path):
@@ -141,7 +141,7 @@ def test_gru_exports_with_hidden_state_only(tmp_path):
 
 
 def test_play_front_end_is_a_play_operator_carried_in_the_state():
-    spec = dataclasses.replace(DEFAULT["fk"], hidden=4, fc1=4, play=(0.5,))
+    spec = dataclasses.replace(DEFAULT["estimator"], hidden=4, fc1=4, play=(0.5,))
     unit = np.array([[-1.0], [1.0]])  # mean 0, std 1: normalisation is the identity
     net = build("fk", unit, np.hstack([unit, unit]), spec)
     # Unit std: a half-width 0.5 band. Up to 2, back to 1.2: the operator stays at 1.7.

@@ -122,14 +122,19 @@ def test_what_cannot_be_started_from_is_one_line(
     assert main([*base, "--run", str(tmp_path / "a"), "--from", str(SHIPPED_MODELS)]) != 0
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "maps 10 → 2 features, this data set 3 → 2" in err, err
-    # a net with the play front end and linear path exports as another graph: its run folder
+    # the estimator (play front end and linear path) exports as another graph: from a models
+    # folder it trains afresh, saying so; from its run folder it fine-tunes
+    est = ["train", "estimator", "--data", str(arm), "--threads", "1", "--max-epochs", "1"]
     run, models = tmp_path / "run", tmp_path / "models"
-    assert main([*base, "--run", str(run), "--hidden", "8", "--fc1", "8"]) == 0
-    assert main(["export", "fk", "--run", str(run), "--out", str(models)]) == 0
+    assert main([*est, "--run", str(run), "--hidden", "8", "--fc1", "8"]) == 0
+    assert main(["export", "estimator", "--run", str(run), "--out", str(models)]) == 0
     capsys.readouterr()
-    assert main([*base, "--run", str(tmp_path / "b"), "--from", str(models)]) != 0
-    err = capsys.readouterr().err.strip()
-    assert "not the paper net's graph" in err and "--from RUN" in err, err
-    assert main([*base, "--run", str(tmp_path / "c"), "--from", str(run)]) == 0
+    assert main([*est, "--run", str(tmp_path / "b"), "--from", str(models)]) == 0
+    out = capsys.readouterr().out
+    assert "estimator: trained afresh" in out and "fine-tuning" not in out, out
+    with pytest.raises(warmstart.WarmStartError, match=r"not the paper net.s graph.*--from RUN"):
+        warmstart.from_models(models, "estimator")
+    assert main([*est, "--run", str(tmp_path / "c"), "--from", str(run)]) == 0
+    assert "estimator: fine-tuning" in capsys.readouterr().out
     assert main([*base, "--run", str(tmp_path / "d"), "--from", str(tmp_path / "none")]) != 0
     assert "neither fk.pt nor fk.json" in capsys.readouterr().err

@@ -78,8 +78,8 @@ def test_bad_model_at_start_refuses_target_mode_and_pressure_still_works(
     assert np.all(np.abs(rig.twin.pressures_kpa - want) < cfg.control.deadband_kpa + 1.0)
 
 
-def _fk_stream(models) -> StreamingSession:  # type: ignore[no-untyped-def]
-    fk = models.nets["fk"]
+def _fk_stream(models, name: str = "estimator") -> StreamingSession:  # type: ignore[no-untyped-def]
+    fk = models.nets[name]
     return StreamingSession(
         fk.session,
         dict(zip(fk.state_inputs, fk.state_outputs, strict=True)),
@@ -91,7 +91,7 @@ def _fk_stream(models) -> StreamingSession:  # type: ignore[no-untyped-def]
 @pytest.mark.parametrize("mode", ["ppc", "ppc-ikp"])
 def test_daemon_setpoints_are_the_pipeline_outputs(good: Path, mode: str) -> None:
     """TARGET chunks → the daemon's buffer → PPC → clamped set-points, tick for tick, and the
-    telemetry estimate is FK of the measured pressures."""
+    telemetry estimate is the estimator net of the measured pressures."""
     cfg = _cfg(good)
     models = load_models(good)
     reference = Pipeline(models, mode, cfg.limits.min_kpa, cfg.limits.max_kpa)

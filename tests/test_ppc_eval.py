@@ -145,8 +145,11 @@ def test_bench_reports_the_documented_keys(models_dir: Path) -> None:
         "window_median_us",
         "window_p99_us",
         "stream_cold_median_us",
+        "stream_feedback_median_us",
+        "estimate_median_us",
     ):
         assert figures[key] > 0
+    assert figures["estimator"] == "estimator"  # the models folder has one
     assert figures["ratio"] == pytest.approx(
         figures["window_median_us"] / figures["stream_median_us"], rel=0.02
     )

@@ -168,14 +168,26 @@ def test_unavailable_mode_is_refused_with_the_reason(models_dir: Path, tmp_path:
         p.set_mode("magic")
 
 
-def test_fk_estimate_streams_the_measured_pressures(models_dir: Path) -> None:
-    models = load_models(models_dir)
+@pytest.mark.parametrize("estimator", ["estimator", "fk"])
+def test_the_estimate_streams_the_measured_pressures_through_the_estimator(
+    models_dir: Path, tmp_path: Path, estimator: str
+) -> None:
+    """The estimator net when the folder has one; a folder without one (made before it)
+    estimates through the chain's FK."""
+    directory = models_dir
+    if estimator == "fk":
+        directory = tmp_path / "models"
+        shutil.copytree(models_dir, directory)
+        for f in directory.glob("estimator.*"):
+            f.unlink()
+    models = load_models(directory)
     p = Pipeline(models, "ppc", LO, HI)
-    fk = _net_stream(models, "fk")
+    assert p.estimator == estimator
+    net = _net_stream(models, estimator)
     rng = np.random.default_rng(3)
     for _ in range(15):
         kpa = rng.uniform(60, 140, 10)
-        (want,) = fk.step({"x": kpa.astype(np.float32).reshape(1, 1, 10)})
+        (want,) = net.step({"x": kpa.astype(np.float32).reshape(1, 1, 10)})
         np.testing.assert_allclose(p.estimate(kpa), want.ravel(), atol=1e-5)
 
 

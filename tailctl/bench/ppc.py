@@ -3,6 +3,8 @@
 Streaming: one step of each net per tick with the recurrent state carried (`FusedChain`, one
 ``run()`` of the folded graph; the separate-session chain is timed too, to show what fusion
 buys), alone and with the task-space feedback's work of a tick (`TipFeedback`: aim, observe).
+The tip estimate (the estimator net, else the FK, on the measured pressures) is timed on its
+own: the daemon runs it after the valve write, so it is not in the set-point latency.
 Window: what the paper's Raspberry Pi did (§V.B) — every tick the last 100 targets go
 through IK, FK and P-comp from a zero state (the full-sequence graphs ``<name>.seq.onnx``)
 and the last sample is the set-point. All run in the same process, taking turns; the garbage
@@ -21,6 +23,7 @@ from tailctl.ppc import trajectories
 from tailctl.ppc.chain import FusedChain, SeparateChain
 from tailctl.ppc.feedback import TipFeedback
 from tailctl.ppc.models import LoadedNet, load_net
+from tailctl.ppc.stream import StreamingSession
 
 WINDOW = 100
 
@@ -82,6 +85,15 @@ def bench(
     n_blocks = max(1, -(-ticks // (BLOCK - SETTLE)))
     loop = trajectories.circle(repeat=2 + (n_blocks * BLOCK + cold + WINDOW) // 250)
     clock = time.perf_counter_ns
+    estimator = "estimator" if (d / "estimator.json").is_file() else "fk"
+    est_net = stream["fk"] if estimator == "fk" else load_net(d, estimator)
+    estimate = StreamingSession(
+        est_net.session,
+        dict(zip(est_net.state_inputs, est_net.state_outputs, strict=True)),
+        dict.fromkeys(est_net.state_inputs, est_net.state_shape),
+        ["y"],
+    )
+    kpa = np.full((1, 1, est_net.meta.channels), 101.3, np.float32)
     feedback = TipFeedback("estimate")
     lag = feedback.tuning.lag_ticks
 
@@ -95,6 +107,7 @@ def bench(
         "stream": lambda i: fused.step(loop[i + WINDOW], loop[i + WINDOW]),
         "feedback": with_feedback,
         "separate": lambda i: separate.step(loop[i + WINDOW], loop[i + WINDOW]),
+        "estimate": lambda i: estimate.step({"x": kpa}),
         "window": lambda i: window.step(loop[i + 1 : i + 1 + WINDOW]),
     }
     times: dict[str, list[int]] = {name: [] for name in (*methods, "cold")}
@@ -125,6 +138,9 @@ def bench(
         "stream_p99_us": round(figures["stream"][1], 1),
         "stream_feedback_median_us": round(figures["feedback"][0], 1),
         "stream_feedback_p99_us": round(figures["feedback"][1], 1),
+        "estimate_median_us": round(figures["estimate"][0], 1),
+        "estimate_p99_us": round(figures["estimate"][1], 1),
+        "estimator": estimator,
         "window_median_us": round(figures["window"][0], 1),
         "window_p99_us": round(figures["window"][1], 1),
         "ratio": round(figures["window"][0] / figures["stream"][0], 1),

@@ -22,7 +22,7 @@ if TYPE_CHECKING:  # torch-importing modules: only inside the handlers at run ti
     from tailctl.learn.nets import NetSpec
     from tailctl.learn.train import TrainConfig
 
-NET_CHOICES = ("fk", "ik", "ikp", "pcomp", "gru", "all")
+NET_CHOICES = ("fk", "estimator", "ik", "ikp", "pcomp", "gru", "all")
 
 
 def _say(msg: str) -> None:
@@ -255,10 +255,17 @@ def _train(args: argparse.Namespace) -> int:
     for name in names:
         t0 = time.monotonic()
         _say(f"train {name}: {len(ds.train)} training sets, {len(ds.test)} test sets")
-        start = warmstart.start_net(args.start_from, name) if args.start_from else None
-        if start is not None:
-            _say(f"{name}: fine-tuning {args.start_from}'s net ({start.spec})")
         spec = _spec(args, name)
+        start = None
+        if args.start_from and warmstart.afresh(args.start_from, name, spec):
+            _say(
+                f"{name}: trained afresh, not from {args.start_from}: its linear path starts "
+                "at its ridge solution on this data, which is the data-efficient step (an "
+                "exported front end is not read back)"
+            )
+        elif args.start_from:
+            start = warmstart.start_net(args.start_from, name)
+            _say(f"{name}: fine-tuning {args.start_from}'s net ({start.spec})")
         if name == "pcomp":
             infos[name] = pipeline.train_pcomp(ds, run, cfg, pcfg, command, spec, _say, start)
         else:

@@ -50,7 +50,10 @@ def _eval(args: argparse.Namespace) -> int:
         print(f"tailctl: eval needs the FK net: {models.errors['fk']}", file=sys.stderr)
         return EXIT_FAULT
     for name, reason in models.errors.items():
-        print(f"tailctl eval: skipping what needs {name}: {reason}", file=sys.stderr)
+        if name == "estimator":
+            print(f"tailctl eval: the tip estimate runs through fk: {reason}", file=sys.stderr)
+        else:
+            print(f"tailctl eval: skipping what needs {name}: {reason}", file=sys.stderr)
     cfg = with_backend(config_from_args(args), "mock") if args.sim else None
     if args.coordinated:
         from tailctl.evaluation.coordinated import main
@@ -142,6 +145,15 @@ def _bench(args: argparse.Namespace) -> int:
         print(
             f"streaming PPC  median {figures['stream_median_us']:8.1f} µs   "
             f"p99 {figures['stream_p99_us']:8.1f} µs   (one fused run() per tick)"
+        )
+        print(
+            f"  + feedback   median {figures['stream_feedback_median_us']:8.1f} µs   "
+            f"p99 {figures['stream_feedback_p99_us']:8.1f} µs   (aim and observe: the tick)"
+        )
+        print(
+            f"  estimate     median {figures['estimate_median_us']:8.1f} µs   "
+            f"p99 {figures['estimate_p99_us']:8.1f} µs   ({figures['estimator']}, after "
+            "the valve write)"
         )
         print(
             f"  separate     median {figures['separate_median_us']:8.1f} µs   "

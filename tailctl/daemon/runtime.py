@@ -228,7 +228,11 @@ class Runtime:
             "setting": self.cfg.ppc.feedback,
             "in_effect": "off" if latest is None else latest.feedback,
         }
-        model = getattr(self.daemon.pipeline, "feedback", None)
+        pipeline = self.daemon.pipeline
+        estimator = getattr(pipeline, "estimator", None)
+        if estimator is not None:
+            out["estimator"] = estimator  # the net the estimate comes from
+        model = getattr(pipeline, "feedback", None)
         if model is not None:
             out.update(model.figures())
         return out

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from tailctl.learn import sync
-from tailctl.ppc.metadata import IKP_LOOKAHEAD, pressure_names
+from tailctl.ppc.metadata import FK_NAMES, IKP_LOOKAHEAD, pressure_names
 from tailctl.telemetry.recorder import read_recording
 
 TIP_NAMES = ["y_mm", "z_mm"]
@@ -257,7 +257,7 @@ def from_csv(
 
 def pairs(name: str, s: SetData, lookahead: int = IKP_LOOKAHEAD) -> tuple[np.ndarray, np.ndarray]:
     """(inputs, outputs) of net ``name`` over one set, both [n, ·], in time order."""
-    if name == "fk":
+    if name in FK_NAMES:
         return s.kpa, s.tip
     if name in ("ik", "ik_gru"):
         return s.tip, s.kpa

@@ -29,6 +29,7 @@ VERIFY_TOL = 1e-5
 
 ROLES = {
     "fk": "forward kinematics: chamber pressures (kPa abs) -> tip Y, Z (mm)",
+    "estimator": "tip estimate: measured chamber pressures (kPa abs) -> tip Y, Z (mm)",
     "ik": "inverse kinematics: tip target Y, Z (mm) -> chamber pressures (kPa abs)",
     "ikp": "inverse kinematics with look-ahead: target 10 ticks ahead -> pressures now",
     "ik_gru": "inverse kinematics, GRU cell (paper §IV.D comparison)",
@@ -140,7 +141,7 @@ def export(
     out.mkdir(parents=True, exist_ok=True)
     net.eval()
     stream, sequence = out / f"{name}.onnx", out / f"{name}.seq.onnx"
-    channels = net.n_in if name == "fk" else net.n_out
+    channels = net.n_in if name in md.FK_NAMES else net.n_out
     std_in, std_out = md.feature_names(name, channels)
     ins, outs = _io_names(net.spec.cell)
     keys = md.rmse_keys(name)

@@ -48,6 +48,7 @@ IK_LR = 0.002
 #: Paper Table I sizes and FK / P-comp rates; IKP and the GRU variant use the IK sizes.
 TABLE_I = {
     "fk": NetSpec(164, 70, 0.015),
+    "estimator": NetSpec(164, 70, 0.015),  # Table I has one FK: the estimator is that FK
     "ik": NetSpec(160, 196, IK_LR),
     "ikp": NetSpec(160, 196, IK_LR),
     "ik_gru": NetSpec(160, 196, IK_LR, cell="gru"),
@@ -58,18 +59,19 @@ TABLE_I = {
 #: 1.6 (≈ 1–16 kPa on the twin), so tails with narrow or wide hysteresis bands are covered.
 PLAY_STD = (0.1, 0.2, 0.4, 0.8, 1.6)
 
-#: The default (measured best, issue 11; models/README.md). FK: the play front end feeding
-#: both a linear path (a 32-tick FIR on pressures and play outputs: a linear
-#: Prandtl–Ishlinskii model with dynamics, started at its ridge solution) and a narrow LSTM
-#: (64/64) that learns what is left, Adam 0.003, no dropout. Measured on held-out tails
-#: with hysteresis ×2.2 and ×2.5, as test RMSE over the FIR's (Y/Z): Table I's LSTM
-#: 0.83/0.77, with the play front end 0.66–0.73, with the linear path too 0.16–0.18.
-#: The IK family and P-comp keep
-#: Table I: neither the front end nor the linear path moved IK off its FIR (a 2-D tip leaves
-#: most of 10 pressures unobservable).
+#: The default (measured best, issues 11 and 12; models/README.md). The estimator, the FK
+#: the task-space feedback looks through: the play front end feeding both a linear path (a
+#: 32-tick FIR on pressures and play outputs: a linear Prandtl–Ishlinskii model with
+#: dynamics, started at its ridge solution) and a narrow LSTM (64/64) that learns what is
+#: left, Adam 0.003, no dropout. Measured on held-out tails with hysteresis ×2.2 and ×2.5,
+#: as test RMSE over the FIR's (Y/Z): Table I's LSTM 0.83/0.77, with the play front end
+#: 0.66–0.73, with the linear path too 0.16–0.18. The chain's FK keeps Table I: P-comp is
+#: trained on its errors, and in closed loop the pair tracked better than with the play FK
+#: in the chain. The IK family and P-comp keep Table I too: neither the front end nor the
+#: linear path moved IK off its FIR (a 2-D tip leaves most of 10 pressures unobservable).
 DEFAULT = {
     **TABLE_I,
-    "fk": NetSpec(64, 64, 0.003, dropout=0.0, play=PLAY_STD, taps=32),
+    "estimator": NetSpec(64, 64, 0.003, dropout=0.0, play=PLAY_STD, taps=32),
 }
 
 #: Named configurations for ``tailctl train --config``.

@@ -23,13 +23,13 @@ from tailctl.learn import pcomp
 from tailctl.learn.baseline import FIR_TAPS, fit_fir, rmse_per_output
 from tailctl.learn.nets import DEFAULT, NetSpec, SeqNet, build
 from tailctl.learn.train import TrainConfig, fit, stream_rmse
-from tailctl.ppc.metadata import rmse_keys
+from tailctl.ppc.metadata import FK_NAMES, rmse_keys
 
 Log = Callable[[str], None]
 #: Fine-tuning's rate, as a fraction of the net's own: it refines a solution (measured in
 #: models/README.md, 3 sets of a held-out tail).
 FINE_TUNE_LR = 0.3
-RECORDED_NETS = ("fk", "ik", "ikp", "ik_gru")
+RECORDED_NETS = ("fk", "estimator", "ik", "ikp", "ik_gru")
 ALL_NETS = (*RECORDED_NETS, "pcomp")
 VAL_FRACTION = 0.15
 
@@ -47,7 +47,7 @@ class PcompConfig:
 
 def rmse_dict(name: str, err_rms: np.ndarray) -> dict[str, float]:
     """Per-output RMSE → the metadata keys: FK per axis, pressure nets over all channels."""
-    if name == "fk":
+    if name in FK_NAMES:
         return {"y_mm": float(err_rms[0]), "z_mm": float(err_rms[1])}
     return {"kpa": float(np.sqrt(np.mean(err_rms**2)))}
 

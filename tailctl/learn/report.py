@@ -30,6 +30,9 @@ def table_ii(infos: dict[str, dict[str, Any]]) -> dict[str, list[float]]:
         "fk_z_mm": _row(infos["fk"], "z_mm"),
         "ik_kpa": _row(infos["ik"], "kpa"),
     }
+    if "estimator" in infos:
+        rows["estimator_y_mm"] = _row(infos["estimator"], "y_mm")
+        rows["estimator_z_mm"] = _row(infos["estimator"], "z_mm")
     for extra in ("ikp", "ik_gru"):
         if extra in infos:
             rows[f"{extra}_kpa"] = _row(infos[extra], "kpa")
@@ -95,6 +98,8 @@ def markdown(rep: dict[str, Any]) -> str:
     labels = {
         "fk_y_mm": ("FK", "Y (mm)"),
         "fk_z_mm": ("", "Z (mm)"),
+        "estimator_y_mm": ("Estimator", "Y (mm)"),
+        "estimator_z_mm": ("", "Z (mm)"),
         "ik_kpa": ("IK", "P (kPa)"),
         "ikp_kpa": ("IKP", "P (kPa)"),
         "ik_gru_kpa": ("IK-GRU", "P (kPa)"),

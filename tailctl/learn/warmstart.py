@@ -100,6 +100,13 @@ def from_models(directory: str | Path, name: str) -> SeqNet:
     return seq
 
 
+def afresh(directory: str | Path, name: str, spec: NetSpec) -> bool:
+    """A net with a linear path (the estimator's recipe) trains afresh when ``directory`` is
+    a models folder: its ridge start already fits the new data, and its exported front end
+    is not read back."""
+    return spec.taps > 0 and not (Path(directory) / f"{name}.pt").is_file()
+
+
 def start_net(directory: str | Path, name: str) -> SeqNet:
     """``directory/<name>.pt`` if there is one (a run folder), else its exported net."""
     checkpoint = Path(directory) / f"{name}.pt"

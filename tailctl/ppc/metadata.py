@@ -29,7 +29,8 @@ ONNX graphs (opset in ``onnx.opset``), all float32, batch 1:
 JSON keys (``format == "tailctl-model/1"``)::
 
     format          "tailctl-model/1"
-    name            "fk" | "ik" | "ikp" | "pcomp" | "ik_gru"
+    name            "fk" | "estimator" | "ik" | "ikp" | "pcomp" | "ik_gru" ("estimator": an FK
+                    kept for the tip estimate from measured pressures, see `tailctl.ppc.pipeline`)
     role            what the net maps, one line of prose
     architecture    {"cell": "lstm"|"gru", "hidden": H, "fc1": N, "dropout": 0.5, "layers": 1,
                      "play": [r…], "taps": D}: play-operator half-widths (input-std units)
@@ -87,7 +88,9 @@ FORMAT = "tailctl-model/1"
 N_CHANNELS = 10
 SAMPLE_PERIOD_S = 0.02
 IKP_LOOKAHEAD = 10
-NAMES = ("fk", "ik", "ikp", "pcomp", "ik_gru")
+NAMES = ("fk", "estimator", "ik", "ikp", "pcomp", "ik_gru")
+#: Nets mapping pressures to the tip: the chain's FK and the estimator.
+FK_NAMES = ("fk", "estimator")
 
 
 class MetadataError(ValueError):
@@ -104,6 +107,7 @@ def feature_names(name: str, n_channels: int = N_CHANNELS) -> tuple[list[str], l
     p = pressure_names(n=n_channels)
     table = {
         "fk": (p, tip),
+        "estimator": (p, tip),
         "ik": (tip, p),
         "ikp": (tip, p),
         "ik_gru": (tip, p),
@@ -115,7 +119,7 @@ def feature_names(name: str, n_channels: int = N_CHANNELS) -> tuple[list[str], l
 
 
 def rmse_keys(name: str) -> tuple[str, ...]:
-    return ("y_mm", "z_mm") if name == "fk" else ("kpa",)
+    return ("y_mm", "z_mm") if name in FK_NAMES else ("kpa",)
 
 
 def sha256_file(path: Path) -> str:
@@ -169,7 +173,7 @@ class ModelMetadata:
     @property
     def channels(self) -> int:
         """Pressure channels: FK's inputs, every other net's outputs."""
-        return len(self.inputs if self.name == "fk" else self.outputs)
+        return len(self.inputs if self.name in FK_NAMES else self.outputs)
 
     def norm(self, key: str) -> np.ndarray:
         return np.asarray(self.normalisation[key], dtype=np.float64)

@@ -17,8 +17,12 @@ passed to `step` are not consecutive (a gap in targets): a state built on a diff
 trajectory would otherwise steer the first ticks after the gap.
 
 `estimate` runs a separate FK stream on the measured pressures: a live end-point estimate
-(a proprioceptive "virtual mocap"). With a `TipFeedback`, every aim is corrected by the online
-model of the chain, and `observe` / `mocap` feed it the tip (`tailctl.ppc.feedback`).
+(a proprioceptive "virtual mocap"), through the ``estimator`` net when the models folder has
+one, else through the chain's ``fk``. They are two roles: the chain's FK is the one P-comp was
+trained against (its errors are P-comp's input), while the estimator only has to be right
+about the tip, and without a camera it is the floor of the closed loop. With a `TipFeedback`,
+every aim is corrected by the online model of the chain, and `observe` / `mocap` feed it the
+tip (`tailctl.ppc.feedback`).
 """
 
 from __future__ import annotations
@@ -45,7 +49,7 @@ NEEDS: dict[str, tuple[str, ...]] = {
     "linear": (),
     "linear-ahead": (),
 }
-NET_NAMES = ("ik", "ikp", "fk", "pcomp", "ik_gru")
+NET_NAMES = ("ik", "ikp", "fk", "pcomp", "ik_gru", "estimator")
 
 
 class PipelineError(Exception):
@@ -129,7 +133,8 @@ class Pipeline:
         self._chains: dict[str, Chain] = {}
         self._mode = ""
         self._last_tick: int | None = None
-        fk = models.nets.get("fk")
+        self.estimator = "estimator" if "estimator" in models.nets else "fk"
+        fk = models.nets.get(self.estimator)
         self._estimator = (
             StreamingSession(
                 fk.session,
