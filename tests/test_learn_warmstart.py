@@ -132,6 +132,11 @@ def test_what_cannot_be_started_from_is_one_line(
     assert main([*est, "--run", str(tmp_path / "b"), "--from", str(models)]) == 0
     out = capsys.readouterr().out
     assert "estimator: trained afresh" in out and "fine-tuning" not in out, out
+    # so does Table I's estimator (no front end of its own) from that exported front end
+    assert (
+        main([*est, "--run", str(tmp_path / "t"), "--from", str(models), "--recipe", "table1"]) == 0
+    )
+    assert "estimator: trained afresh" in capsys.readouterr().out
     with pytest.raises(warmstart.WarmStartError, match=r"not the paper net.s graph.*--from RUN"):
         warmstart.from_models(models, "estimator")
     assert main([*est, "--run", str(tmp_path / "c"), "--from", str(run)]) == 0

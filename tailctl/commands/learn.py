@@ -259,9 +259,9 @@ def _train(args: argparse.Namespace) -> int:
         start = None
         if args.start_from and warmstart.afresh(args.start_from, name, spec):
             _say(
-                f"{name}: trained afresh, not from {args.start_from}: its linear path starts "
-                "at its ridge solution on this data, which is the data-efficient step (an "
-                "exported front end is not read back)"
+                f"{name}: trained afresh, not from {args.start_from}: a linear path starts at "
+                "its ridge solution on this data, the data-efficient step (an exported front "
+                "end is not read back)"
             )
         elif args.start_from:
             start = warmstart.start_net(args.start_from, name)

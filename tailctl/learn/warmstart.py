@@ -19,7 +19,7 @@ from tailctl.learn.export import run_stream
 from tailctl.learn.nets import TABLE_I, NetSpec, SeqNet
 from tailctl.learn.pipeline import load_checkpoint
 from tailctl.ppc.lean import PlainLayers, plain_layers
-from tailctl.ppc.metadata import MetadataError
+from tailctl.ppc.metadata import MetadataError, ModelMetadata
 from tailctl.ppc.models import LoadedNet, ModelError, load_net
 
 #: ONNX gate blocks in torch's order: LSTM i,o,f,c → i,f,g,o; GRU z,r,h → r,z,n.
@@ -101,10 +101,20 @@ def from_models(directory: str | Path, name: str) -> SeqNet:
 
 
 def afresh(directory: str | Path, name: str, spec: NetSpec) -> bool:
-    """A net with a linear path (the estimator's recipe) trains afresh when ``directory`` is
-    a models folder: its ridge start already fits the new data, and its exported front end
-    is not read back."""
-    return spec.taps > 0 and not (Path(directory) / f"{name}.pt").is_file()
+    """Whether ``name`` trains afresh instead of from a models folder ``directory``: a net with
+    a linear path (the estimator's recipe), or one whose exported graph has a front end, which
+    is not read back. Its ridge start is the data-efficient step; a run folder's checkpoint
+    is always a start."""
+    d = Path(directory)
+    if (d / f"{name}.pt").is_file():
+        return False
+    if spec.taps > 0:
+        return True
+    try:
+        arch = ModelMetadata.read(d / f"{name}.json").architecture
+    except (MetadataError, OSError):
+        return False  # start_net says what is missing
+    return bool(arch.get("taps") or arch.get("play"))
 
 
 def start_net(directory: str | Path, name: str) -> SeqNet:
