@@ -115,6 +115,23 @@ def test_export_verification_catches_a_graph_that_differs(small_fk, tmp_path):
             net.fc2.bias -= 0.01
 
 
+def test_a_failed_export_leaves_no_model_files(small_fk, tmp_path, monkeypatch):
+    net, x_test = small_fk
+    monkeypatch.setattr(ex, "VERIFY_TOL", -1.0)  # no graph can pass
+    with pytest.raises(ex.ExportError, match="differs"):
+        ex.export(
+            net,
+            "fk",
+            tmp_path,
+            x_test[:20],
+            {},
+            {"y_mm": 1.0, "z_mm": 1.0},
+            [{"y_mm": 1.0, "z_mm": 1.0}],
+            "tailctl test",
+        )
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_gru_exports_with_hidden_state_only(tmp_path):
     rng = np.random.default_rng(1)
     kpa, tip = _synthetic(300, rng)

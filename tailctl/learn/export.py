@@ -2,9 +2,9 @@
 
 Both forms come from one wrapper whose state is an explicit input and output, so the
 streaming graph is the sequence graph at T = 1. Export checks itself: onnxruntime must
-reproduce PyTorch to within 1e-5 (in units of each output's training std) for a streamed run
-of several ticks and for a whole sequence, or the export fails. The metadata format is
-`tailctl.ppc.metadata`.
+reproduce PyTorch to within 1e-4 (in units of each output's training std) for a streamed run
+of 200 ticks and for a whole sequence, or the export fails and leaves no model files. The
+metadata format is `tailctl.ppc.metadata`.
 """
 
 from __future__ import annotations
@@ -25,7 +25,9 @@ from tailctl.learn.nets import SeqNet
 from tailctl.ppc import metadata as md
 
 OPSET = 17
-VERIFY_TOL = 1e-5
+#: float32 LSTMs drift from PyTorch by ~1e-5 std over 200 ticks (measured: P-comp on 51 sets,
+#: 1.9e-5); a wrong graph differs by orders more, and the nets' errors are ~0.1–1 std.
+VERIFY_TOL = 1e-4
 
 ROLES = {
     "fk": "forward kinematics: chamber pressures (kPa abs) -> tip Y, Z (mm)",
@@ -190,9 +192,14 @@ def export(
     )
     # Checked before any file is written: a failing export leaves no half-made model.
     meta.validate(str(out / f"{name}.json"))
-    _export(net, stream, 1)
-    _export(net, sequence, None)
-    verify(net, stream, sequence, x_check)
+    try:
+        _export(net, stream, 1)
+        _export(net, sequence, None)
+        verify(net, stream, sequence, x_check)
+    except Exception:
+        stream.unlink(missing_ok=True)
+        sequence.unlink(missing_ok=True)
+        raise
     meta.onnx["sha256"] = {p.name: md.sha256_file(p) for p in (stream, sequence)}
     meta.write(out)
     return meta
