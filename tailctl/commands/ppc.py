@@ -98,9 +98,10 @@ def _demo(args: argparse.Namespace) -> int:
     directory = _models_path(args)
     cfg = config_from_args(args)
     mode = args.mode or cfg.ppc.mode
+    source = "mocap datagrams from the twin" if args.mocap else "no camera: the tip estimate"
     print(
         f"tailctl demo: daemon on the twin, PPC mode {mode}, feedback {cfg.ppc.feedback} "
-        f"({'mocap datagrams from the twin' if args.mocap else 'no camera: the FK estimate'}), "
+        f"({source}), "
         f"models {directory}; "
         f"streaming {', '.join(demo.SHAPES)} at {args.speed:g} mm/s over UDP…",
         flush=True,

@@ -210,8 +210,7 @@ def _score(
 
 def table(results: list[ShapeResult]) -> str:
     lines = [
-        "| shape | mm/s | mode | feedback | RMSE Y mm | RMSE Z mm | nRMSE % "
-        "| FK estimate vs tip mm |",
+        "| shape | mm/s | mode | feedback | RMSE Y mm | RMSE Z mm | nRMSE % | estimate vs tip mm |",
         "|---|---:|---|---|---:|---:|---:|---|",
     ]
     for r in results:
