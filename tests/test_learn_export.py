@@ -176,3 +176,28 @@ def test_play_front_end_is_a_play_operator_carried_in_the_state():
     assert float(state[0][0, 0, -1]) == pytest.approx(1.5)
     # What a training stream cut at row i starts from: the state after rows 0..i-1.
     assert net.play_history(x[0].numpy())[:, 0].tolist() == pytest.approx([0.0, 0.0, 1.5])
+
+
+def test_the_linear_paths_ridge_penalty_is_the_one_that_validates_best():
+    """Little noisy data and many FIR weights: the start is the penalty with the least
+    validation loss, found as training does it, not the smallest penalty."""
+    from tailctl.learn.train import RIDGE_ALPHAS, stream_mse
+
+    rng = np.random.default_rng(5)
+    x, y = _synthetic(700, rng)
+    y = y + rng.normal(0, 8.0, y.shape)  # noise a 320-weight FIR would fit
+    spec = dataclasses.replace(DEFAULT["estimator"], hidden=4, fc1=4)
+    torch.manual_seed(0)
+    net = build("estimator", x[:400], y[:400], spec)
+    train, val = [(x[:400], y[:400])], [(x[400:], y[400:])]
+    hist = fit(net, train, val, TrainConfig(max_epochs=0), log=lambda _m: None)
+    probe = build("estimator", x[:400], y[:400], spec)
+    scores = []
+    for w, b in probe.linear_starts(train, RIDGE_ALPHAS):
+        probe.set_linear(w, b)
+        scores.append(stream_mse(probe, val, ()))
+    best = int(np.argmin(scores))
+    assert best != 0  # on this data the smallest penalty over-fits
+    assert hist.best_val == pytest.approx(scores[best])
+    w, _ = probe.linear_starts(train, [RIDGE_ALPHAS[best]])[0]
+    np.testing.assert_allclose(net.linear.weight.detach().numpy(), w.numpy(), atol=1e-6)

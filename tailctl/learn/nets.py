@@ -18,6 +18,7 @@ streaming form ``x, h0, c0 → y, h1, c1`` with a state of H + P; the metadata s
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -164,11 +165,12 @@ class SeqNet(nn.Module):
         return state
 
     @torch.no_grad()
-    def fit_linear(self, seqs: list[tuple[np.ndarray, np.ndarray]], alpha: float = 1e-3) -> None:
-        """Start the linear path at the ridge solution on the cell's inputs (the play front
-        end's outputs included: a linear Prandtl–Ishlinskii model with dynamics) and the
-        recurrent path at zero output, so training refines a model that already fits.
-        Each sequence runs from the zero state, as the net will."""
+    def linear_starts(
+        self, seqs: list[tuple[np.ndarray, np.ndarray]], alphas: Sequence[float]
+    ) -> list[tuple[Tensor, Tensor]]:
+        """The linear path's ridge solutions on the cell's inputs (the play front end's
+        outputs included: a linear Prandtl–Ishlinskii model with dynamics), one per penalty,
+        for `set_linear`. Each sequence runs from the zero state, as the net will."""
         assert self.linear is not None
         taps = self.spec.taps
         n_feat = self.n_in + self.n_play
@@ -179,7 +181,13 @@ class SeqNet(nn.Module):
             # Row t: the window oldest first, tick-major — the layout of the linear weight.
             return ext.unfold(0, taps, 1).transpose(1, 2).reshape(len(x), -1)
 
-        w, b = self._ridge([(window(x), y) for x, y in seqs], alpha)
+        return self._ridge([(window(x), y) for x, y in seqs], alphas)
+
+    @torch.no_grad()
+    def set_linear(self, w: Tensor, b: Tensor) -> None:
+        """The linear path at (w, b) and the recurrent path at zero output, so training
+        refines a model that already fits."""
+        assert self.linear is not None
         self.linear.weight.copy_(w)
         self.linear.bias.copy_(b)
         self.fc2.weight.zero_()
@@ -200,13 +208,15 @@ class SeqNet(nn.Module):
             out, _ = self.rnn(xn, h0 if self.spec.cell == "lstm" else h0[0])
             return self.fc1(out)[0]
 
-        w, b = self._ridge([(fc1_outputs(x), y) for x, y in seqs], alpha)
+        ((w, b),) = self._ridge([(fc1_outputs(x), y) for x, y in seqs], [alpha])
         self.fc2.weight.copy_(w)
         self.fc2.bias.copy_(b)
 
-    def _ridge(self, rows: list[tuple[Tensor, np.ndarray]], alpha: float) -> tuple[Tensor, Tensor]:
+    def _ridge(
+        self, rows: list[tuple[Tensor, np.ndarray]], alphas: Sequence[float]
+    ) -> list[tuple[Tensor, Tensor]]:
         """(weight [O, N], bias [O]) of the ridge fit from features [T, N] to each sequence's
-        normalised outputs, the penalty ``alpha`` per sample on the weights, not the bias."""
+        normalised outputs for each penalty (per sample, on the weights, not the bias)."""
         n = rows[0][0].shape[1] + 1
         gram = torch.zeros(n, n, dtype=torch.float64)
         cross = torch.zeros(n, self.n_out, dtype=torch.float64)
@@ -216,10 +226,13 @@ class SeqNet(nn.Module):
             gram += a.T @ a
             cross += a.T @ self.normalise_y(torch.as_tensor(y, dtype=torch.float32)).double()
             count += len(features)
-        reg = alpha * count * torch.eye(n, dtype=torch.float64)
-        reg[-1, -1] = 0.0
-        w = torch.linalg.solve(gram + reg, cross)
-        return w[:-1].T.float(), w[-1].float()
+        eye = torch.eye(n, dtype=torch.float64)
+        eye[-1, -1] = 0.0
+        out = []
+        for alpha in alphas:
+            w = torch.linalg.solve(gram + alpha * count * eye, cross)
+            out.append((w[:-1].T.float(), w[-1].float()))
+        return out
 
     def _cell_inputs(self, xn: Tensor) -> Tensor:
         """Cell inputs [1, T, F + P] of one normalised sequence [1, T, F] from the zero state."""

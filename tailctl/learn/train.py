@@ -24,6 +24,8 @@ from tailctl.learn.nets import SeqNet
 Pair = tuple[np.ndarray, np.ndarray]
 Log = Callable[[str], None]
 LINEAR_LR_FACTOR = 0.01
+#: Ridge penalties the linear path's start is chosen from, on validation.
+RIDGE_ALPHAS = (1e-3, 1e-2, 0.1, 1.0, 10.0)
 
 
 @dataclass(frozen=True)
@@ -128,10 +130,22 @@ def fit(
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=cfg.lr_patience)
     hist = History()
     if net.linear is not None and not cfg.keep_start:
-        net.fit_linear(list(train))
-        # The ridge start is a candidate too: training must beat it to replace it.
-        hist.best_val = stream_mse(net, val, val_from)
-        log(f"{label} epoch   0  linear path at its ridge solution  val {hist.best_val:.4f}")
+        # The ridge start's penalty is chosen on validation (measured: on 2 sets of one tail
+        # 0.1 beats 1e-3, test 2.45 / 2.80 mm against 2.91 / 3.54), and that start is a
+        # candidate too: training must beat it to replace it.
+        starts = net.linear_starts(list(train), RIDGE_ALPHAS)
+        scores = []
+        for w, b in starts:
+            net.set_linear(w, b)
+            scores.append(stream_mse(net, val, val_from))
+        pick = int(np.argmin(scores))
+        net.set_linear(*starts[pick])
+        hist.best_val = scores[pick]
+        tried = ", ".join(f"{a:g}: {v:.4f}" for a, v in zip(RIDGE_ALPHAS, scores, strict=True))
+        log(
+            f"{label} epoch   0  linear path at its ridge solution, penalty "
+            f"{RIDGE_ALPHAS[pick]:g}  val {hist.best_val:.4f}  (val by penalty {tried})"
+        )
     elif cfg.keep_start:
         hist.best_val = stream_mse(net, val, val_from)
         log(f"{label} epoch   0  the net fine-tuning starts from  val {hist.best_val:.4f}")
