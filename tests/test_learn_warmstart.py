@@ -113,6 +113,25 @@ def _arm_csv(path: Path, seed: int) -> None:
     path.write_text("\n".join(rows) + "\n")
 
 
+def _tamper_play_thresholds(onnx_path: Path, json_path: Path) -> None:
+    """Doubles the graph's play thresholds and re-signs the file in its metadata."""
+    import hashlib
+    import json
+
+    import onnx
+    from onnx import numpy_helper
+
+    model = onnx.load(str(onnx_path))
+    for i, t in enumerate(model.graph.initializer):
+        if t.name == "net.play_r":
+            doubled = numpy_helper.to_array(t) * 2
+            model.graph.initializer[i].CopyFrom(numpy_helper.from_array(doubled, t.name))
+    onnx.save(model, str(onnx_path))
+    meta = json.loads(json_path.read_text())
+    meta["onnx"]["sha256"][onnx_path.name] = hashlib.sha256(onnx_path.read_bytes()).hexdigest()
+    json_path.write_text(json.dumps(meta))
+
+
 def test_what_cannot_be_started_from_is_one_line(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -122,24 +141,28 @@ def test_what_cannot_be_started_from_is_one_line(
     assert main([*base, "--run", str(tmp_path / "a"), "--from", str(SHIPPED_MODELS)]) != 0
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "maps 10 → 2 features, this data set 3 → 2" in err, err
-    # the estimator (play front end and linear path) exports as another graph: from a models
-    # folder it trains afresh, saying so; from its run folder it fine-tunes
+    # the estimator (play front end and linear path) is read back from its exported graph
+    # as well as from its run folder, and both starts are the same net
     est = ["train", "estimator", "--data", str(arm), "--threads", "1", "--max-epochs", "1"]
     run, models = tmp_path / "run", tmp_path / "models"
     assert main([*est, "--run", str(run), "--hidden", "8", "--fc1", "8"]) == 0
     assert main(["export", "estimator", "--run", str(run), "--out", str(models)]) == 0
     capsys.readouterr()
-    assert main([*est, "--run", str(tmp_path / "b"), "--from", str(models)]) == 0
-    out = capsys.readouterr().out
-    assert "estimator: trained afresh" in out and "fine-tuning" not in out, out
-    # so does Table I's estimator (no front end of its own) from that exported front end
-    assert (
-        main([*est, "--run", str(tmp_path / "t"), "--from", str(models), "--recipe", "table1"]) == 0
+    back, (trained, _) = (
+        warmstart.from_models(models, "estimator"),
+        load_checkpoint(run / "estimator.pt"),
     )
-    assert "estimator: trained afresh" in capsys.readouterr().out
-    with pytest.raises(warmstart.WarmStartError, match=r"not the paper net.s graph.*--from RUN"):
-        warmstart.from_models(models, "estimator")
+    x = np.random.default_rng(1).normal(1.0, 0.3, (120, 3))
+    np.testing.assert_allclose(back.run(x), trained.run(x), atol=1e-4)
+    assert back.spec.play == trained.spec.play and back.spec.taps == trained.spec.taps
+    assert main([*est, "--run", str(tmp_path / "b"), "--from", str(models)]) == 0
+    assert "estimator: fine-tuning" in capsys.readouterr().out
     assert main([*est, "--run", str(tmp_path / "c"), "--from", str(run)]) == 0
     assert "estimator: fine-tuning" in capsys.readouterr().out
+    # a graph whose play thresholds are not its declared half-widths is refused in one line
+    _tamper_play_thresholds(models / "estimator.onnx", models / "estimator.json")
+    assert main([*est, "--run", str(tmp_path / "e"), "--from", str(models)]) != 0
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "play thresholds differ" in err, err
     assert main([*base, "--run", str(tmp_path / "d"), "--from", str(tmp_path / "none")]) != 0
     assert "neither fk.pt nor fk.json" in capsys.readouterr().err

@@ -255,17 +255,10 @@ def _train(args: argparse.Namespace) -> int:
     for name in names:
         t0 = time.monotonic()
         _say(f"train {name}: {len(ds.train)} training sets, {len(ds.test)} test sets")
-        spec = _spec(args, name)
-        start = None
-        if args.start_from and warmstart.afresh(args.start_from, name, spec):
-            _say(
-                f"{name}: trained afresh, not from {args.start_from}: a linear path starts at "
-                "its ridge solution on this data, the data-efficient step (an exported front "
-                "end is not read back)"
-            )
-        elif args.start_from:
-            start = warmstart.start_net(args.start_from, name)
+        start = warmstart.start_net(args.start_from, name) if args.start_from else None
+        if start is not None:
             _say(f"{name}: fine-tuning {args.start_from}'s net ({start.spec})")
+        spec = _spec(args, name)
         if name == "pcomp":
             infos[name] = pipeline.train_pcomp(ds, run, cfg, pcfg, command, spec, _say, start)
         else:

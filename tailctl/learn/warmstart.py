@@ -3,9 +3,11 @@
 A lab's tail is not the twins the shipped nets learned on, and a worn tail drifts from the
 one that was recorded; `tailctl train NET --from DIR` starts from DIR's net instead of random
 weights, so a short recording (``tailctl record --sets 3``) adapts it. DIR is a run folder
-(its ``<name>.pt`` checkpoint: any recipe) or a models folder (an exported paper net, read
-back from its streaming ONNX graph; the graph's gate order and layouts are turned back into
-torch's, and the result is checked against the ONNX session before it is used).
+(its ``<name>.pt`` checkpoint: any recipe) or a models folder (an exported net, read back
+from its streaming ONNX graph: the paper net's folded pattern, or a net with a play front end
+and a linear path by the names and order our exporter gives its weights; the graph's gate
+order and layouts are turned back into torch's, and the result is checked against the ONNX
+session before it is used).
 """
 
 from __future__ import annotations
@@ -14,12 +16,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from onnx import numpy_helper
 
 from tailctl.learn.export import run_stream
-from tailctl.learn.nets import TABLE_I, NetSpec, SeqNet
+from tailctl.learn.nets import DEFAULT, TABLE_I, NetSpec, SeqNet
 from tailctl.learn.pipeline import load_checkpoint
 from tailctl.ppc.lean import PlainLayers, plain_layers
-from tailctl.ppc.metadata import MetadataError, ModelMetadata
+from tailctl.ppc.metadata import MetadataError
 from tailctl.ppc.models import LoadedNet, ModelError, load_net
 
 #: ONNX gate blocks in torch's order: LSTM i,o,f,c → i,f,g,o; GRU z,r,h → r,z,n.
@@ -68,6 +71,51 @@ def _from_layers(name: str, net: LoadedNet, layers: PlainLayers) -> SeqNet:
     return seq
 
 
+def _from_front_end(name: str, net: LoadedNet) -> SeqNet:
+    """A net with a play front end and a linear path, from the weights of its exported graph:
+    the named buffers and biases, the recurrent node's W, R, B and the MatMuls in graph order
+    (FC1, FC2, then the linear path)."""
+    g = net.proto.graph
+    inits = {t.name: numpy_helper.to_array(t).astype(np.float64) for t in g.initializer}
+    arch = net.meta.architecture
+    rnn = next((n for n in g.node if n.op_type in ("LSTM", "GRU")), None)
+    mats = [inits[i] for n in g.node if n.op_type == "MatMul" for i in n.input if i in inits]
+    names = ("x_mean", "x_std", "y_mean", "y_std", "play_r", "fc1.bias", "fc2.bias")
+    if rnn is None or any(f"net.{k}" not in inits for k in names) or len(mats) < 2:
+        raise WarmStartError(f"{net.path}: not a graph this reader knows (no {name} weights)")
+    taps = int(arch.get("taps", 0))
+    if taps and (len(mats) != 3 or "net.linear.bias" not in inits):
+        raise WarmStartError(f"{net.path}: no linear path in the graph, {taps} taps declared")
+    spec = NetSpec(
+        hidden=int(arch["hidden"]),
+        fc1=int(arch["fc1"]),
+        lr=DEFAULT["estimator"].lr,  # the rate of the recipe with a front end
+        cell="lstm" if rnn.op_type == "LSTM" else "gru",
+        dropout=float(arch.get("dropout", 0.0)),
+        play=tuple(float(r) for r in arch.get("play", [])),
+        taps=taps,
+    )
+    v = {k: inits[f"net.{k}"] for k in names}
+    seq = SeqNet(spec, v["x_mean"], v["x_std"], v["y_mean"], v["y_std"])
+    if not np.allclose(seq.play_r.double().numpy(), v["play_r"], rtol=1e-6):
+        raise WarmStartError(f"{net.path}: play thresholds differ from the declared half-widths")
+    w, r, b = (inits[i] for i in rnn.input[1:4])
+    gh = w.shape[1]
+    with torch.no_grad():
+        seq.rnn.weight_ih_l0.copy_(_gates(w[0], rnn.op_type))
+        seq.rnn.weight_hh_l0.copy_(_gates(r[0], rnn.op_type))
+        seq.rnn.bias_ih_l0.copy_(_gates(b[0, :gh], rnn.op_type))
+        seq.rnn.bias_hh_l0.copy_(_gates(b[0, gh:], rnn.op_type))
+        for layer, m, bias in ((seq.fc1, mats[0], "fc1.bias"), (seq.fc2, mats[1], "fc2.bias")):
+            layer.weight.copy_(torch.as_tensor(m.T, dtype=torch.float32))
+            layer.bias.copy_(torch.as_tensor(v[bias], dtype=torch.float32))
+        if seq.linear is not None:
+            seq.linear.weight.copy_(torch.as_tensor(mats[2].T, dtype=torch.float32))
+            seq.linear.bias.copy_(torch.as_tensor(inits["net.linear.bias"], dtype=torch.float32))
+    seq.eval()
+    return seq
+
+
 def _check(net: LoadedNet, seq: SeqNet) -> None:
     """Both run the same 200 ticks of inputs around the training range: they must agree."""
     rng = np.random.default_rng(0)
@@ -90,31 +138,9 @@ def from_models(directory: str | Path, name: str) -> SeqNet:
     except ModelError as exc:
         raise WarmStartError(str(exc)) from exc
     layers = plain_layers(net)
-    if layers is None:
-        raise WarmStartError(
-            f"{net.path}: not the paper net's graph (a front end or a linear path?); "
-            "fine-tune from the run folder that trained it (--from RUN, its .pt checkpoints)"
-        )
-    seq = _from_layers(name, net, layers)
+    seq = _from_layers(name, net, layers) if layers is not None else _from_front_end(name, net)
     _check(net, seq)
     return seq
-
-
-def afresh(directory: str | Path, name: str, spec: NetSpec) -> bool:
-    """Whether ``name`` trains afresh instead of from a models folder ``directory``: a net with
-    a linear path (the estimator's recipe), or one whose exported graph has a front end, which
-    is not read back. Its ridge start is the data-efficient step; a run folder's checkpoint
-    is always a start."""
-    d = Path(directory)
-    if (d / f"{name}.pt").is_file():
-        return False
-    if spec.taps > 0:
-        return True
-    try:
-        arch = ModelMetadata.read(d / f"{name}.json").architecture
-    except (MetadataError, OSError):
-        return False  # start_net says what is missing
-    return bool(arch.get("taps") or arch.get("play"))
 
 
 def start_net(directory: str | Path, name: str) -> SeqNet:
