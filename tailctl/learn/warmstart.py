@@ -43,6 +43,16 @@ def _gates(a: np.ndarray, op: str) -> torch.Tensor:
     )
 
 
+@torch.no_grad()
+def _set_rnn(seq: SeqNet, w: np.ndarray, r: np.ndarray, b: np.ndarray, op: str) -> None:
+    """The recurrent layer from ONNX W [1, G·H, F], R [1, G·H, H], B [1, 2·G·H]."""
+    gh = w.shape[1]
+    seq.rnn.weight_ih_l0.copy_(_gates(w[0], op))
+    seq.rnn.weight_hh_l0.copy_(_gates(r[0], op))
+    seq.rnn.bias_ih_l0.copy_(_gates(b[0, :gh], op))
+    seq.rnn.bias_hh_l0.copy_(_gates(b[0, gh:], op))
+
+
 def _from_layers(name: str, net: LoadedNet, layers: PlainLayers) -> SeqNet:
     arch = net.meta.architecture
     cell = "lstm" if layers.op == "LSTM" else "gru"
@@ -57,12 +67,8 @@ def _from_layers(name: str, net: LoadedNet, layers: PlainLayers) -> SeqNet:
         dropout=float(arch.get("dropout", 0.5)),
     )
     seq = SeqNet(spec, layers.x_mean, layers.x_std, layers.y_mean, layers.y_std)
-    gh = layers.w.shape[1]
+    _set_rnn(seq, layers.w, layers.r, layers.b, layers.op)
     with torch.no_grad():
-        seq.rnn.weight_ih_l0.copy_(_gates(layers.w[0], layers.op))
-        seq.rnn.weight_hh_l0.copy_(_gates(layers.r[0], layers.op))
-        seq.rnn.bias_ih_l0.copy_(_gates(layers.b[0, :gh], layers.op))
-        seq.rnn.bias_hh_l0.copy_(_gates(layers.b[0, gh:], layers.op))
         seq.fc1.weight.copy_(torch.as_tensor(layers.fc1_w.T, dtype=torch.float32))
         seq.fc1.bias.copy_(torch.as_tensor(layers.fc1_b, dtype=torch.float32))
         seq.fc2.weight.copy_(torch.as_tensor(layers.fc2_w.T, dtype=torch.float32))
@@ -99,13 +105,8 @@ def _from_front_end(name: str, net: LoadedNet) -> SeqNet:
     seq = SeqNet(spec, v["x_mean"], v["x_std"], v["y_mean"], v["y_std"])
     if not np.allclose(seq.play_r.double().numpy(), v["play_r"], rtol=1e-6):
         raise WarmStartError(f"{net.path}: play thresholds differ from the declared half-widths")
-    w, r, b = (inits[i] for i in rnn.input[1:4])
-    gh = w.shape[1]
+    _set_rnn(seq, *(inits[i] for i in rnn.input[1:4]), rnn.op_type)
     with torch.no_grad():
-        seq.rnn.weight_ih_l0.copy_(_gates(w[0], rnn.op_type))
-        seq.rnn.weight_hh_l0.copy_(_gates(r[0], rnn.op_type))
-        seq.rnn.bias_ih_l0.copy_(_gates(b[0, :gh], rnn.op_type))
-        seq.rnn.bias_hh_l0.copy_(_gates(b[0, gh:], rnn.op_type))
         for layer, m, bias in ((seq.fc1, mats[0], "fc1.bias"), (seq.fc2, mats[1], "fc2.bias")):
             layer.weight.copy_(torch.as_tensor(m.T, dtype=torch.float32))
             layer.bias.copy_(torch.as_tensor(v[bias], dtype=torch.float32))
