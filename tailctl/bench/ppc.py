@@ -20,10 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from tailctl.ppc import trajectories
-from tailctl.ppc.chain import FusedChain, SeparateChain
+from tailctl.ppc.chain import FusedChain, SeparateChain, net_stream
 from tailctl.ppc.feedback import TipFeedback
 from tailctl.ppc.models import LoadedNet, load_net
-from tailctl.ppc.stream import StreamingSession
 
 WINDOW = 100
 
@@ -87,12 +86,7 @@ def bench(
     clock = time.perf_counter_ns
     estimator = "estimator" if (d / "estimator.json").is_file() else "fk"
     est_net = stream["fk"] if estimator == "fk" else load_net(d, estimator)
-    estimate = StreamingSession(
-        est_net.session,
-        dict(zip(est_net.state_inputs, est_net.state_outputs, strict=True)),
-        dict.fromkeys(est_net.state_inputs, est_net.state_shape),
-        ["y"],
-    )
+    estimate = net_stream(est_net)
     kpa = np.full((1, 1, est_net.meta.channels), 101.3, np.float32)
     feedback = TipFeedback("estimate")
     lag = feedback.tuning.lag_ticks

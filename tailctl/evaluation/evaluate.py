@@ -27,9 +27,9 @@ import numpy as np
 from tailctl.config import Config
 from tailctl.evaluation import scoring
 from tailctl.ppc import trajectories
+from tailctl.ppc.chain import net_stream
 from tailctl.ppc.feedback import SOURCES
 from tailctl.ppc.pipeline import Models, Pipeline, feedback_from_config
-from tailctl.ppc.stream import StreamingSession
 
 if TYPE_CHECKING:
     from tailctl.sim.params import TwinParams
@@ -143,12 +143,7 @@ def _ahead(targets: np.ndarray, i: int, k: int) -> np.ndarray:
 def fk_sim(models: Models, case: Case, mode: str, ik: str = "ik", ppc: Config | None = None) -> Run:
     """The mode's set-points, tick by tick, through a fresh FK stream as the simulator."""
     fk = models.nets["fk"]
-    simulator = StreamingSession(
-        fk.session,
-        dict(zip(fk.state_inputs, fk.state_outputs, strict=True)),
-        dict.fromkeys(fk.state_inputs, fk.state_shape),
-        ["y"],
-    )
+    simulator = net_stream(fk)
     pipeline = _pipeline(models, mode, ik, ppc or Config())
     p = plan(case)
     la = pipeline.lookahead

@@ -44,7 +44,8 @@ def _x(v: np.ndarray) -> np.ndarray:
     return np.asarray(v, dtype=np.float32).reshape(1, 1, -1)
 
 
-def _stream(net: LoadedNet) -> StreamingSession:
+def net_stream(net: LoadedNet) -> StreamingSession:
+    """One net run tick by tick from the zero state, its ``y`` out."""
     states = dict(zip(net.state_inputs, net.state_outputs, strict=True))
     shapes = dict.fromkeys(net.state_inputs, net.state_shape)
     return StreamingSession(net.session, states, shapes, ["y"])
@@ -56,9 +57,9 @@ class SeparateChain:
     def __init__(
         self, ik: LoadedNet, fk: LoadedNet | None, pcomp: LoadedNet | None, lo: float, hi: float
     ) -> None:
-        self._ik = _stream(ik)
-        self._fk = _stream(fk) if fk is not None else None
-        self._pcomp = _stream(pcomp) if pcomp is not None else None
+        self._ik = net_stream(ik)
+        self._fk = net_stream(fk) if fk is not None else None
+        self._pcomp = net_stream(pcomp) if pcomp is not None else None
         self._lo, self._hi = lo, hi
 
     def reset(self) -> None:

@@ -33,11 +33,10 @@ from pathlib import Path
 import numpy as np
 
 from tailctl.config import N_CHANNELS, Config
-from tailctl.ppc.chain import Chain, FusedChain, SeparateChain, TickOutput
+from tailctl.ppc.chain import Chain, FusedChain, SeparateChain, TickOutput, net_stream
 from tailctl.ppc.feedback import FeedbackTuning, TipFeedback
 from tailctl.ppc.linear import LinearMap, LinearMapError
 from tailctl.ppc.models import LoadedNet, ModelError, load_net, models_dir
-from tailctl.ppc.stream import StreamingSession
 
 MODES = ("ik-only", "ppc", "ppc-ahead", "ppc-ikp", "linear", "linear-ahead")
 #: Networks each mode needs (``ik`` may be swapped for ``ik_gru`` by the evaluation).
@@ -135,16 +134,7 @@ class Pipeline:
         self._last_tick: int | None = None
         self.estimator = "estimator" if "estimator" in models.nets else "fk"
         fk = models.nets.get(self.estimator)
-        self._estimator = (
-            StreamingSession(
-                fk.session,
-                dict(zip(fk.state_inputs, fk.state_outputs, strict=True)),
-                dict.fromkeys(fk.state_inputs, fk.state_shape),
-                ["y"],
-            )
-            if fk is not None
-            else None
-        )
+        self._estimator = net_stream(fk) if fk is not None else None
         self.set_mode(mode)
 
     @property
