@@ -183,12 +183,25 @@ def test_the_estimate_streams_the_measured_pressures_through_the_estimator(
     models = load_models(directory)
     p = Pipeline(models, "ppc", LO, HI)
     assert p.estimator == estimator
+    # left out is not an error: the estimator is optional
+    assert "estimator" not in models.errors and p.estimator_error is None
     net = _net_stream(models, estimator)
     rng = np.random.default_rng(3)
     for _ in range(15):
         kpa = rng.uniform(60, 140, 10)
         (want,) = net.step({"x": kpa.astype(np.float32).reshape(1, 1, 10)})
         np.testing.assert_allclose(p.estimate(kpa), want.ravel(), atol=1e-5)
+
+
+def test_a_broken_estimator_falls_back_to_the_fk_and_says_why(
+    models_dir: Path, tmp_path: Path
+) -> None:
+    directory = tmp_path / "models"
+    shutil.copytree(models_dir, directory)
+    (directory / "estimator.onnx").write_bytes(b"not onnx")
+    p = Pipeline(load_models(directory), "ppc", LO, HI)
+    assert p.estimator == "fk"
+    assert p.estimator_error is not None and "estimator.onnx" in p.estimator_error
 
 
 def test_non_finite_target_is_an_error_not_a_setpoint(models_dir: Path) -> None:

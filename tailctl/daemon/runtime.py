@@ -232,6 +232,9 @@ class Runtime:
         estimator = getattr(pipeline, "estimator", None)
         if estimator is not None:
             out["estimator"] = estimator  # the net the estimate comes from
+            error = getattr(pipeline, "estimator_error", None)
+            if error:
+                out["estimator_error"] = error
         model = getattr(pipeline, "feedback", None)
         if model is not None:
             out.update(model.figures())

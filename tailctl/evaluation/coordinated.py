@@ -48,7 +48,6 @@ PAPER_RATE_DEG_S = 2.6
 RATES = (PAPER_RATE_DEG_S, 4 * PAPER_RATE_DEG_S, 8 * PAPER_RATE_DEG_S)
 CYCLES = 3
 SETTLE_S = 3.0  # at rest first: the tail reaches q0, the nets and the feedback warm up
-FEEDBACK = SOURCES
 BASE_PITCHES = (-15.0, 0.0, 15.0)
 BASE_CASE = Case("circle", 75.0, 3)
 ROBOT = ("10.0.0.2", 47_000)
@@ -221,7 +220,7 @@ def coordinated(
     models: Models,
     motion: str,
     rate_deg_s: float,
-    feedbacks: tuple[str, ...] = FEEDBACK,
+    feedbacks: tuple[str, ...] = SOURCES,
     cycles: int = CYCLES,
     seed: int = 0,
 ) -> list[Coordinated]:

@@ -289,14 +289,10 @@ def suite(
     shaped = [Case(shape, speed, loops) for shape in NON_STATIC for speed in speeds] + qs
     for tail in ("default", held_out):
         for case in shaped:
-            for feedback in FEEDBACK:
+            for feedback in SOURCES:
                 if tail == "default" and feedback == "off":
                     continue  # already above
                 yield Item(case, default_mode, feedback=feedback, tail=tail)
-
-
-#: Closed-loop feedback variants of the evaluation.
-FEEDBACK = SOURCES
 
 
 def run_suite(

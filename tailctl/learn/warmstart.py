@@ -53,6 +53,13 @@ def _set_rnn(seq: SeqNet, w: np.ndarray, r: np.ndarray, b: np.ndarray, op: str) 
     seq.rnn.bias_hh_l0.copy_(_gates(b[0, gh:], op))
 
 
+@torch.no_grad()
+def _set_dense(layer: torch.nn.Linear, matmul: np.ndarray, bias: np.ndarray) -> None:
+    """A linear layer from its ONNX MatMul operand (the weight transposed) and bias."""
+    layer.weight.copy_(torch.as_tensor(matmul.T, dtype=torch.float32))
+    layer.bias.copy_(torch.as_tensor(bias, dtype=torch.float32))
+
+
 def _from_layers(name: str, net: LoadedNet, layers: PlainLayers) -> SeqNet:
     arch = net.meta.architecture
     cell = "lstm" if layers.op == "LSTM" else "gru"
@@ -68,11 +75,8 @@ def _from_layers(name: str, net: LoadedNet, layers: PlainLayers) -> SeqNet:
     )
     seq = SeqNet(spec, layers.x_mean, layers.x_std, layers.y_mean, layers.y_std)
     _set_rnn(seq, layers.w, layers.r, layers.b, layers.op)
-    with torch.no_grad():
-        seq.fc1.weight.copy_(torch.as_tensor(layers.fc1_w.T, dtype=torch.float32))
-        seq.fc1.bias.copy_(torch.as_tensor(layers.fc1_b, dtype=torch.float32))
-        seq.fc2.weight.copy_(torch.as_tensor(layers.fc2_w.T, dtype=torch.float32))
-        seq.fc2.bias.copy_(torch.as_tensor(layers.fc2_b, dtype=torch.float32))
+    _set_dense(seq.fc1, layers.fc1_w, layers.fc1_b)
+    _set_dense(seq.fc2, layers.fc2_w, layers.fc2_b)
     seq.eval()
     return seq
 
@@ -106,13 +110,10 @@ def _from_front_end(name: str, net: LoadedNet) -> SeqNet:
     if not np.allclose(seq.play_r.double().numpy(), v["play_r"], rtol=1e-6):
         raise WarmStartError(f"{net.path}: play thresholds differ from the declared half-widths")
     _set_rnn(seq, *(inits[i] for i in rnn.input[1:4]), rnn.op_type)
-    with torch.no_grad():
-        for layer, m, bias in ((seq.fc1, mats[0], "fc1.bias"), (seq.fc2, mats[1], "fc2.bias")):
-            layer.weight.copy_(torch.as_tensor(m.T, dtype=torch.float32))
-            layer.bias.copy_(torch.as_tensor(v[bias], dtype=torch.float32))
-        if seq.linear is not None:
-            seq.linear.weight.copy_(torch.as_tensor(mats[2].T, dtype=torch.float32))
-            seq.linear.bias.copy_(torch.as_tensor(inits["net.linear.bias"], dtype=torch.float32))
+    _set_dense(seq.fc1, mats[0], v["fc1.bias"])
+    _set_dense(seq.fc2, mats[1], v["fc2.bias"])
+    if seq.linear is not None:
+        _set_dense(seq.linear, mats[2], inits["net.linear.bias"])
     seq.eval()
     return seq
 

@@ -49,6 +49,8 @@ NEEDS: dict[str, tuple[str, ...]] = {
     "linear-ahead": (),
 }
 NET_NAMES = ("ik", "ikp", "fk", "pcomp", "ik_gru", "estimator")
+#: Nets a folder may leave out without that being an error (the FK estimates instead).
+OPTIONAL = ("estimator",)
 
 
 class PipelineError(Exception):
@@ -89,6 +91,8 @@ def load_models(directory: str | Path, names: tuple[str, ...] = NET_NAMES) -> Mo
     """Load every net it can; failures are kept as reasons, not raised."""
     models = Models(directory=Path(directory))
     for name in names:
+        if name in OPTIONAL and not (models.directory / f"{name}.json").is_file():
+            continue
         try:
             net = load_net(models.directory, name)
         except ModelError as exc:
@@ -133,8 +137,10 @@ class Pipeline:
         self._mode = ""
         self._last_tick: int | None = None
         self.estimator = "estimator" if "estimator" in models.nets else "fk"
-        fk = models.nets.get(self.estimator)
-        self._estimator = net_stream(fk) if fk is not None else None
+        #: Why an estimator file that is there did not load (the estimate then uses the FK).
+        self.estimator_error = models.errors.get("estimator")
+        net = models.nets.get(self.estimator)
+        self._estimator = net_stream(net) if net is not None else None
         self.set_mode(mode)
 
     @property
