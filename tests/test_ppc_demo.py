@@ -18,9 +18,8 @@ def models_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_a_square_streamed_over_udp_is_tracked_and_scored(models_dir: Path) -> None:
-    (result,) = demo.run(
-        load(None), models_dir, "ppc", speed_mm_s=85.0, loops=1, shapes=("square",)
-    )
+    ran = demo.run(load(None), models_dir, "ppc", speed_mm_s=85.0, loops=1, shapes=("square",))
+    (result,) = ran.shapes
     run = result.run
     p = evaluate.plan(evaluate.Case("square", 85.0, 1))
     n = p.scored.stop - p.scored.start
@@ -31,3 +30,8 @@ def test_a_square_streamed_over_udp_is_tracked_and_scored(models_dir: Path) -> N
     assert result.telemetry_frames > 0.8 * len(run.target)  # telemetry reached the client
     assert np.isfinite(result.estimate_rmse_mm).all()
     assert "| square | 85 | ppc |" in demo.table([result])
+    # The loop's own figures come back: every tick of the run, its lateness measured.
+    assert ran.loop.ticks >= len(run.target)
+    assert ran.loop.overruns <= ran.loop.skipped
+    assert 0 <= ran.loop.lateness_us["p50"] <= ran.loop.lateness_us["max"]
+    assert ran.loop.line().startswith(f"deadline loop: {ran.loop.ticks} ticks")

@@ -80,6 +80,21 @@ def test_wall_clock_runner_keeps_pace_with_real_time():
     assert reading > 104.0  # the daemon-side read sees air arriving in real time
 
 
+def test_wall_clock_runner_publishes_the_tip_without_its_lock():
+    with SimRig(Config()) as rig:
+        runner = WallClockRunner(rig.twin)
+        rest = runner.tip_mm
+        np.testing.assert_array_equal(rest, rig.twin.tip_mm)
+        with runner:
+            rig.hardware.valves.write([ValveState.INFLATE] * 5 + [ValveState.HOLD] * 5)
+            time.sleep(0.5)
+            with runner.lock:
+                seen, truth = runner.tip_mm, rig.twin.tip_mm
+        # A snapshot of the last burst, replaced rather than written in place.
+        np.testing.assert_array_equal(seen, truth)
+        assert seen is not rest and np.abs(seen - rest).max() > 1.0
+
+
 def test_randomised_parameters_stay_plausible_and_differ_by_seed():
     base = TwinParams()
     a = randomised(base, np.random.default_rng(1), Randomisation())

@@ -107,21 +107,20 @@ def _demo(args: argparse.Namespace) -> int:
         flush=True,
     )
     try:
-        results = demo.run(
-            cfg, directory, mode, args.speed, args.loops, args.port, mocap=args.mocap
-        )
+        result = demo.run(cfg, directory, mode, args.speed, args.loops, args.port, mocap=args.mocap)
     except (ModelError, PipelineError) as exc:
         print(f"tailctl: demo: {exc}", file=sys.stderr)
         return EXIT_FAULT
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    for r in results:
+    for r in result.shapes:
         report.plot(
             [r.run],
             out / f"demo_{r.run.case.shape}.png",
             f"tailctl demo over UDP: {r.run.case.shape} at {args.speed:g} mm/s",
         )
-    print(demo.table(results))
+    print(demo.table(result.shapes))
+    print(result.loop.line())
     print(f"plots: {', '.join(str(out / f'demo_{s}.png') for s in demo.SHAPES)}")
     return EXIT_OK
 

@@ -44,6 +44,31 @@ class ShapeResult:
     telemetry_frames: int
 
 
+@dataclass(frozen=True)
+class LoopFigures:
+    """How the deadline loop kept time while the twin, the client and the daemon shared the
+    process: a tick that overran shows here, not only in a log line."""
+
+    ticks: int
+    overruns: int
+    skipped: int
+    lateness_us: dict[str, float]
+
+    def line(self) -> str:
+        late = self.lateness_us
+        return (
+            f"deadline loop: {self.ticks} ticks, {self.overruns} overruns "
+            f"({self.skipped} ticks skipped), start lateness p50 / p99 / max "
+            f"{late['p50']:.0f} / {late['p99']:.0f} / {late['max']:.0f} µs"
+        )
+
+
+@dataclass(frozen=True)
+class DemoResult:
+    shapes: list[ShapeResult]
+    loop: LoopFigures
+
+
 def _free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -110,7 +135,7 @@ def run(
     port: int | None = None,
     shapes: tuple[str, ...] = SHAPES,
     mocap: bool = False,
-) -> list[ShapeResult]:
+) -> DemoResult:
     """Run the daemon on the twin, stream the shapes over UDP, score each one.
 
     The task-space feedback is the config's (``ppc.feedback``); with ``mocap`` the twin's
@@ -149,10 +174,12 @@ def run(
         def on_tick(record: TickRecord) -> None:
             publish(record)
             if record.mode == "target" and record.state is State.RUN:
-                with runner.lock:
-                    tip = rig.twin.tip_mm.copy()
+                # The runner's snapshot, not the twin under its lock: the tick must not wait
+                # out a burst of the twin's physics (up to a few ms on a busy machine).
                 samples.append(
-                    Sample(record.tick, record.target, tip, record.estimate, record.feedback)
+                    Sample(
+                        record.tick, record.target, runner.tip_mm, record.estimate, record.feedback
+                    )
                 )
 
         runtime.daemon.on_tick = on_tick
@@ -186,10 +213,13 @@ def run(
         raise RuntimeError(f"demo client failed: {errors[0]}") from errors[0]
     if code != 0:
         raise RuntimeError(f"the daemon stopped with exit code {code}: {runtime.exit_reason}")
-    return [
+    stats = runtime.daemon.loop
+    loop = LoopFigures(runtime.daemon.ticks, stats.overruns, stats.skipped, stats.lateness_us())
+    scored = [
         _score(case, p, samples[a:b], frames[0] // len(cases), mode)
         for case, p, (a, b) in zip(cases, plans, marks, strict=True)
     ]
+    return DemoResult(scored, loop)
 
 
 def _score(
