@@ -233,7 +233,7 @@ class PPCConfig:
     feedback: str = choice("auto", "off", "estimate", "mocap", default="auto")
     mocap_latency_ms: float = span(0.0, 500.0, "ms", default=10.0)
     mocap_timeout_ms: float = span(20.0, 5_000.0, "ms", default=100.0)
-    feedback_max_mm: float = span(0.0, 100.0, "mm", default=40.0)
+    feedback_max_mm: float = span(0.0, 100.0, "mm", default=35.0)
 
 
 @dataclass(frozen=True)

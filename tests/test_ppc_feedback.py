@@ -91,6 +91,40 @@ def test_aims_that_hit_a_pressure_limit_teach_nothing() -> None:
     assert np.allclose(fb.figures()["gain"], np.eye(2))
 
 
+def _steady_error(setting: str, tuning: FeedbackTuning) -> float:
+    """Mean tip error over the last of 4 circles on a badly shrunk chain, the true tip fed as
+    the estimate and (``auto``) as a mocap frame every tick."""
+    plant = AffinePlant(np.array([[0.7, -0.1], [0.1, 0.7]]), np.array([2.0, -3.0]))
+    fb = TipFeedback(setting, tuning, mocap_timeout_ticks=5)
+    path = circle(speed_mm_s=75.0)
+    targets = np.concatenate([path] * 4)
+    aims: dict[int, np.ndarray] = {}
+    errors = []
+    for tick in range(len(targets) - LAG):
+        aims[tick + LAG] = fb.aim(tick + LAG, targets[tick + LAG])
+        if tick in aims:
+            y = plant.tip(aims[tick])
+            fb.observe(tick, y)
+            if setting == "auto":
+                fb.mocap(tick, y, now=tick)
+            errors.append(np.linalg.norm(y - targets[tick]))
+    assert fb.source == ("mocap" if setting == "auto" else "estimate")
+    return float(np.mean(errors[-len(path) :]))
+
+
+def test_mocap_is_trusted_more_than_the_estimate() -> None:
+    """The pull towards the identity costs a residual on a chain far from it; from mocap (the
+    truth) the pull is weaker, so the same data leaves less of it."""
+    tuning = FeedbackTuning(lag_ticks=LAG)
+    assert tuning.mocap_leak < tuning.leak
+    from_estimate = _steady_error("estimate", tuning)
+    from_mocap = _steady_error("auto", tuning)
+    assert from_mocap < 0.5 * from_estimate
+    # The leak is the whole difference: with the same pull the two learn alike.
+    same = dataclasses.replace(tuning, mocap_leak=tuning.leak)
+    assert _steady_error("auto", same) == pytest.approx(from_estimate, rel=1e-3)
+
+
 def test_mocap_is_used_while_fresh_then_the_estimate_takes_over() -> None:
     fb = TipFeedback("auto", FeedbackTuning(lag_ticks=LAG), mocap_timeout_ticks=5)
     fb.observe(0, np.zeros(2))

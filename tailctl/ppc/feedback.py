@@ -13,8 +13,10 @@ the feedback identifies the whole chain online as
 inverts it for the next aims: ``c = A⁻¹ (T − b)``. That is feedforward through an identified
 model, not a high-gain loop, so it is not limited by the loop's lag (≈ 10 ticks), and the
 parameters move slowly (a Kalman filter on a random walk, pulled back towards the identity so
-unexcited directions cannot wander). A velocity (lead) term was tried as well and measured
-worse: the look-ahead already aims at the right tick, and a lead term kicks at every corner.
+unexcited directions cannot wander; pulled less when it learns from mocap, the truth, than
+from the estimate, whose own errors the pull keeps from being learned as the tail's). A
+velocity (lead) term was tried as well and measured worse: the look-ahead already aims at the
+right tick, and a lead term kicks at every corner.
 
 ``y`` is the mocap tip while it is fresh (a lab's camera), otherwise the FK estimate from the
 measured pressures (on the quadruped). The estimate cannot see the nets' own model error, so
@@ -46,14 +48,15 @@ _HISTORY = 128  # ticks of aims kept for pairing (≫ the lag plus the mocap lat
 
 @dataclass(frozen=True)
 class FeedbackTuning:
-    """Constants chosen by measurement on the twin (see the README's PPC section)."""
+    """Constants chosen by measurement on twin tails (see the README's PPC section)."""
 
     lag_ticks: int = 8  # set-point → tip: an aim at tick j is observed at tick j
-    max_mm: float = 40.0  # largest correction |c − T|
+    max_mm: float = 35.0  # largest correction |c − T| (`ppc.feedback_max_mm`)
     process: float = 3e-6  # random-walk variance of each parameter per tick
     noise: float = 1e-4  # measurement variance, in (mm / 100)²
     prior: float = 1e-2  # initial parameter variance
-    leak: float = 1e-3  # pull towards the identity per tick
+    leak: float = 1e-3  # pull towards the identity per update from the estimate (one a tick)
+    mocap_leak: float = 3e-4  # the same per mocap frame: the truth needs less of a prior
     handover: float = 0.02  # smoothing of mocap − estimate per observed tick
     workspace_mm: float = 120.0  # mocap frames outside this radius are dropped
 
@@ -82,7 +85,6 @@ class TipFeedback:
         self._t = [1.0, 0.0, 0.0, 1.0, 0.0, 0.0]
         p0 = self.tuning.prior
         self._cov = [p0, 0.0, 0.0, 0.0, p0, 0.0, 0.0, 0.0, p0]  # row-major 3 × 3
-        self._keep = 1.0 - self.tuning.leak
         self._aims: list[tuple[float, float]] = [(0.0, 0.0)] * _HISTORY  # by aim tick
         self._aimed = [-1] * _HISTORY  # which tick each row is for
         self._clipped = [False] * _HISTORY
@@ -155,7 +157,7 @@ class TipFeedback:
         self._est[row] = (ey, ez)
         self._est_tick[row] = tick
         if self.source == "estimate":
-            self._learn(tick, ey + self._offset[0], ez + self._offset[1])
+            self._learn(tick, ey + self._offset[0], ez + self._offset[1], self.tuning.leak)
 
     def mocap(self, tick: int, yz: np.ndarray, now: int) -> None:
         """A mocap frame of the tip as it was at ``tick`` (arrival minus latency), arriving
@@ -180,9 +182,9 @@ class TipFeedback:
             (ey, ez), (oy, oz), h = self._est[row], self._offset, self.tuning.handover
             self._offset = (oy + h * (y - ey - oy), oz + h * (z - ez - oz))
         if self.setting in ("auto", "mocap"):
-            self._learn(tick, y, z)
+            self._learn(tick, y, z, self.tuning.mocap_leak)
 
-    def _learn(self, tick: int, y: float, z: float) -> None:
+    def _learn(self, tick: int, y: float, z: float, leak: float) -> None:
         """One Kalman step of theta on the pair (aim at ``tick``, tip (y, z))."""
         row = tick % _HISTORY
         if self._aimed[row] != tick or self._clipped[row]:
@@ -198,7 +200,7 @@ class TipFeedback:
         ey = y / _SCALE - (f0 * t00 + f1 * t10 + t20)
         ez = z / _SCALE - (f0 * t01 + f1 * t11 + t21)
         # The update, then towards the prior: A ← A + leak (I − A), the offsets towards zero.
-        keep, leak = self._keep, self.tuning.leak
+        keep = 1.0 - leak
         self._t = [
             (t00 + g0 * ey) * keep + leak,
             (t01 + g0 * ez) * keep,
