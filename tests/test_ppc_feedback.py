@@ -29,8 +29,11 @@ class AffinePlant:
         return self.gain @ aim + self.offset
 
 
-def _track(fb: TipFeedback, plant: AffinePlant, path: np.ndarray, loops: int) -> np.ndarray:
-    """Tip error per tick while the feedback aims along ``loops`` repeats of ``path``."""
+def _track(
+    fb: TipFeedback, plant: AffinePlant, path: np.ndarray, loops: int, mocap: bool = False
+) -> np.ndarray:
+    """Tip error per tick while the feedback aims along ``loops`` repeats of ``path``; the
+    true tip is the estimate, and with ``mocap`` also a mocap frame every tick."""
     targets = np.concatenate([path] * loops)
     aims: dict[int, np.ndarray] = {}
     errors = []
@@ -39,6 +42,8 @@ def _track(fb: TipFeedback, plant: AffinePlant, path: np.ndarray, loops: int) ->
         if tick in aims:
             y = plant.tip(aims[tick])
             fb.observe(tick, y)
+            if mocap:
+                fb.mocap(tick, y, now=tick)
             errors.append(np.linalg.norm(y - targets[tick]))
     return np.array(errors)
 
@@ -93,21 +98,11 @@ def test_aims_that_hit_a_pressure_limit_teach_nothing() -> None:
 
 def _steady_error(setting: str, tuning: FeedbackTuning) -> float:
     """Mean tip error over the last of 4 circles on a badly shrunk chain, the true tip fed as
-    the estimate and (``auto``) as a mocap frame every tick."""
+    the estimate and (``auto``) as mocap."""
     plant = AffinePlant(np.array([[0.7, -0.1], [0.1, 0.7]]), np.array([2.0, -3.0]))
     fb = TipFeedback(setting, tuning, mocap_timeout_ticks=5)
     path = circle(speed_mm_s=75.0)
-    targets = np.concatenate([path] * 4)
-    aims: dict[int, np.ndarray] = {}
-    errors = []
-    for tick in range(len(targets) - LAG):
-        aims[tick + LAG] = fb.aim(tick + LAG, targets[tick + LAG])
-        if tick in aims:
-            y = plant.tip(aims[tick])
-            fb.observe(tick, y)
-            if setting == "auto":
-                fb.mocap(tick, y, now=tick)
-            errors.append(np.linalg.norm(y - targets[tick]))
+    errors = _track(fb, plant, path, loops=4, mocap=setting == "auto")
     assert fb.source == ("mocap" if setting == "auto" else "estimate")
     return float(np.mean(errors[-len(path) :]))
 
