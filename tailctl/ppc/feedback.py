@@ -34,6 +34,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tailctl.config import PPCConfig
+
 #: What the daemon can be told (``ppc.feedback``) and what can be in effect.
 SETTINGS = ("auto", "off", "estimate", "mocap")
 SOURCES = ("off", "estimate", "mocap")  # also the feedback variants of every evaluation
@@ -51,7 +53,7 @@ class FeedbackTuning:
     """Constants chosen by measurement on twin tails (see the README's PPC section)."""
 
     lag_ticks: int = 8  # set-point → tip: an aim at tick j is observed at tick j
-    max_mm: float = 35.0  # largest correction |c − T| (`ppc.feedback_max_mm`)
+    max_mm: float = PPCConfig.feedback_max_mm  # largest correction |c − T|
     process: float = 3e-6  # random-walk variance of each parameter per tick
     noise: float = 1e-4  # measurement variance, in (mm / 100)²
     prior: float = 1e-2  # initial parameter variance

@@ -20,10 +20,11 @@ class WallClockRunner:
     """Advances ``twin`` in real time (times ``speed``) on a daemon thread.
 
     ``lock`` is held while the twin steps: take it to read or save the twin's state
-    consistently from another thread. ``tip_mm`` is the tip after the last burst, a fresh
-    array each time and never written in place, so a reader on a deadline (the daemon's tick)
-    gets it without waiting out a burst. If the machine falls behind, the runner catches up in
-    bursts of at most `MAX_CATCH_UP_S` and counts the time it was late in ``late_s``.
+    consistently from another thread. ``tip_mm`` is the tip after the last burst, readable
+    without the lock by a reader on a deadline (the daemon's tick): `TailTwin.tip_mm` makes a
+    fresh array each time, and it is replaced, never written in place. If the machine falls
+    behind, the runner catches up in bursts of at most `MAX_CATCH_UP_S` and counts the time it
+    was late in ``late_s``.
     """
 
     def __init__(self, twin: TailTwin, chunk_s: float = 0.001, speed: float = 1.0) -> None:
@@ -34,7 +35,7 @@ class WallClockRunner:
         self.speed = speed
         self.lock = threading.Lock()
         self.late_s = 0.0
-        self.tip_mm = twin.tip_mm.copy()
+        self.tip_mm = twin.tip_mm
         self.error: BaseException | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -74,7 +75,7 @@ class WallClockRunner:
                         twin0 -= behind - MAX_CATCH_UP_S  # drop what cannot be caught up
                     with self.lock:
                         self.twin.step(burst)
-                        self.tip_mm = self.twin.tip_mm.copy()
+                        self.tip_mm = self.twin.tip_mm
                 else:
                     self._stop.wait((self.chunk_s - behind) / self.speed)
         except BaseException as exc:  # handed to stop(); the thread must not die silently
