@@ -69,13 +69,17 @@ def test_mocap_frames_come_at_120_hz_late_by_the_latency_and_near_the_true_tip()
 
 
 def test_wall_clock_runner_keeps_pace_with_real_time():
-    with SimRig(Config()) as rig, WallClockRunner(rig.twin) as runner:
-        start = time.monotonic()
-        rig.hardware.valves.write([ValveState.INFLATE] + [ValveState.HOLD] * 9)
-        time.sleep(0.4)
-        with runner.lock:
-            elapsed, twin_time = time.monotonic() - start, rig.twin.time
-        reading = rig.hardware.read().kpa[0]
+    with SimRig(Config()) as rig:
+        # Load the compiled kernels first: a first step of ~0.2 s would be dropped as lateness
+        # (the test failed when run on its own, passed after other twin tests had warmed up).
+        rig.twin.step(rig.twin.dt)
+        with WallClockRunner(rig.twin) as runner:
+            start, twin0 = time.monotonic(), rig.twin.time
+            rig.hardware.valves.write([ValveState.INFLATE] + [ValveState.HOLD] * 9)
+            time.sleep(0.4)
+            with runner.lock:
+                elapsed, twin_time = time.monotonic() - start, rig.twin.time - twin0
+            reading = rig.hardware.read().kpa[0]
     assert twin_time == pytest.approx(elapsed, abs=0.05)
     assert reading > 104.0  # the daemon-side read sees air arriving in real time
 
