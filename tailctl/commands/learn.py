@@ -230,6 +230,7 @@ TRAIN_OPTIONS = (
     ("--traj-ticks", "traj_ticks"),
     ("--threads", "threads"),
     ("--from", "start_from"),
+    ("--fk", "fk"),
 )
 
 
@@ -250,6 +251,9 @@ def _train(args: argparse.Namespace) -> int:
     names = (
         pipeline.ALL_NETS if args.net == "all" else ("ik_gru" if args.net == "gru" else args.net,)
     )
+    if args.fk and args.net == "all":
+        raise UsageError("train all: --fk is for one net (train all trains its own FK)")
+    fk = warmstart.start_net(args.fk, "fk") if args.fk else None
     infos, seconds = {}, {}
     t_all = time.monotonic()
     for name in names:
@@ -260,9 +264,11 @@ def _train(args: argparse.Namespace) -> int:
             _say(f"{name}: fine-tuning {args.start_from}'s net ({start.spec})")
         spec = _spec(args, name)
         if name == "pcomp":
-            infos[name] = pipeline.train_pcomp(ds, run, cfg, pcfg, command, spec, _say, start)
+            infos[name] = pipeline.train_pcomp(ds, run, cfg, pcfg, command, spec, _say, start, fk)
         else:
-            infos[name] = pipeline.train_recorded(name, ds, run, cfg, command, spec, _say, start)
+            infos[name] = pipeline.train_recorded(
+                name, ds, run, cfg, command, spec, _say, start, fk
+            )
         seconds[name] = time.monotonic() - t0
     _say(f"train: {', '.join(names)} in {time.monotonic() - t_all:.1f} s; checkpoints in {run}")
     if args.net == "all":
@@ -397,6 +403,12 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         metavar="DIR",
         help="fine-tune the nets of DIR (a run folder's checkpoints, or a models folder such "
         "as the shipped models/) on this data instead of training new ones",
+    )
+    tr.add_argument(
+        "--fk",
+        metavar="DIR",
+        help="the FK that P-comp is trained through and the IK family is scored through: "
+        "DIR's (a run folder or a models folder such as models/; default this run's fk.pt)",
     )
     tr.set_defaults(func=_train)
     needs_extra(tr, "train")

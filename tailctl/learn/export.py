@@ -159,6 +159,7 @@ def export(
             "layers": 1,
             "play": list(net.spec.play),
             "taps": net.spec.taps,
+            "unseen_weight": net.spec.unseen_weight,
         },
         inputs=std_in,
         outputs=std_out,

@@ -17,6 +17,7 @@ streaming form ``x, h0, c0 → y, h1, c1`` with a state of H + P; the metadata s
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -40,6 +41,9 @@ class NetSpec:
     dropout: float = 0.5
     play: tuple[float, ...] = ()  # play-operator half-widths, input-std units; () = none
     taps: int = 0  # linear path: a causal FIR of this many ticks on the cell's inputs; 0 = none
+    # IK family: weight of the pressure error along the directions the tip does not show
+    # (`tailctl.learn.observable`); 1 = plain mean squared error.
+    unseen_weight: float = 1.0
 
 
 #: IK rate measured on the twin: Table I's 0.015 left the IK LSTM in a state whose pressures
@@ -68,10 +72,18 @@ PLAY_STD = (0.1, 0.2, 0.4, 0.8, 1.6)
 #: as test RMSE over the FIR's (Y/Z): Table I's LSTM 0.83/0.77, with the play front end
 #: 0.66–0.73, with the linear path too 0.16–0.18. The chain's FK keeps Table I: P-comp is
 #: trained on its errors, and in closed loop the pair tracked better than with the play FK
-#: in the chain. The IK family and P-comp keep Table I too: neither the front end nor the
-#: linear path moved IK off its FIR (a 2-D tip leaves most of 10 pressures unobservable).
+#: in the chain. The IK family and P-comp keep Table I's sizes: neither the front end nor
+#: the linear path moved IK off its FIR. What moved the IK family is its loss: a 2-D tip
+#: shows two of the 10 pressure directions, and weighting the error along the other eight by
+#: `UNSEEN_WEIGHT` took the tip error of the IK's pressures through the FK from 6.5 to 3.6 mm
+#: on the paper's 18 twin sets, its pressure RMSE staying at the floor (models/README.md).
+UNSEEN_WEIGHT = 0.1
 DEFAULT = {
     **TABLE_I,
+    **{
+        name: dataclasses.replace(TABLE_I[name], unseen_weight=UNSEEN_WEIGHT)
+        for name in ("ik", "ikp", "ik_gru")
+    },
     "estimator": NetSpec(64, 64, 0.003, dropout=0.0, play=PLAY_STD, taps=32),
 }
 

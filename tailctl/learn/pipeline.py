@@ -19,8 +19,8 @@ import torch
 
 from tailctl.learn import dataset as dsmod
 from tailctl.learn import export as exmod
-from tailctl.learn import pcomp
-from tailctl.learn.baseline import FIR_TAPS, fit_fir, rmse_per_output
+from tailctl.learn import observable, pcomp
+from tailctl.learn.baseline import FIR_TAPS, Fir, fit_fir, rmse_per_output
 from tailctl.learn.nets import DEFAULT, NetSpec, SeqNet, build
 from tailctl.learn.train import TrainConfig, fit, stream_rmse
 from tailctl.ppc.metadata import FK_NAMES, rmse_keys
@@ -30,6 +30,7 @@ Log = Callable[[str], None]
 #: models/README.md, 3 sets of a held-out tail).
 FINE_TUNE_LR = 0.3
 RECORDED_NETS = ("fk", "estimator", "ik", "ikp", "ik_gru")
+IK_FAMILY = ("ik", "ikp", "ik_gru")
 ALL_NETS = (*RECORDED_NETS, "pcomp")
 VAL_FRACTION = 0.15
 
@@ -60,16 +61,16 @@ def _pooled_rmse(net: SeqNet, pairs: Sequence[tuple[np.ndarray, np.ndarray]]) ->
 
 def fir_baseline(
     name: str,
-    train_pairs: Sequence[tuple[np.ndarray, np.ndarray]],
+    fir: Fir,
     test_groups: Sequence[Sequence[tuple[np.ndarray, np.ndarray]]],
     net_test_sets: Sequence[dict[str, float]],
 ) -> dict[str, Any]:
-    """The linear FIR on the net's own input history, fitted and scored on the net's split.
+    """The linear FIR on the net's own input history (fitted on the net's training split),
+    scored on the net's test split.
 
     Each test group is one test set of the net: one recorded set, or P-comp's held-out
     trajectories (pooled over them, as the net's figure is).
     """
-    fir = fit_fir(train_pairs)
     sets = []
     for group in test_groups:
         sq = [rmse_per_output(fir.predict(x), y) ** 2 * len(x) for x, y in group]
@@ -100,6 +101,19 @@ def versus_baseline(name: str, info: dict[str, Any]) -> str:
     return f"{name}: test " + ", ".join(parts)
 
 
+def ik_floor_line(name: str, baseline: dict[str, Any]) -> str:
+    """One line: the floor of an IK's pressure RMSE, and its pressures in task space."""
+    line = f"{name}: floor {baseline['unseen_kpa']:.3g} kPa (the pressures the tip does not show)"
+    ts = baseline.get("task_space")
+    if ts is None:
+        return line + "; no FK to score the tip through"
+    net, fir, ratio = ts["net_mm"], ts["fir_mm"], ts["ratio"]
+    return (
+        f"{line}; tip through the FK net {net['y_mm']:.3g} / {net['z_mm']:.3g} mm vs FIR "
+        f"{fir['y_mm']:.3g} / {fir['z_mm']:.3g} (ratio {ratio['y_mm']:.2f} / {ratio['z_mm']:.2f})"
+    )
+
+
 def save_checkpoint(path: Path, net: SeqNet, info: dict[str, Any]) -> None:
     tmp = path.with_name(path.name + ".tmp")
     torch.save(
@@ -113,6 +127,11 @@ def save_checkpoint(path: Path, net: SeqNet, info: dict[str, Any]) -> None:
         tmp,
     )
     tmp.replace(path)
+
+
+def _run_fk(run: Path) -> SeqNet | None:
+    path = run / "fk.pt"
+    return load_checkpoint(path)[0] if path.is_file() else None
 
 
 def load_checkpoint(path: Path) -> tuple[SeqNet, dict[str, Any]]:
@@ -151,6 +170,48 @@ def data_info(ds: dsmod.Dataset) -> dict[str, Any]:
     }
 
 
+def _recorded(ds: dsmod.Dataset, idx: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+    """Pressures and tip of the sets ``idx``, concatenated."""
+    return (
+        np.concatenate([ds.sets[i].kpa for i in idx]),
+        np.concatenate([ds.sets[i].tip for i in idx]),
+    )
+
+
+def ik_loss_weight(name: str, net: SeqNet, ds: dsmod.Dataset) -> np.ndarray | None:
+    """The IK family's loss matrix (`tailctl.learn.observable`) in the net's normalised
+    outputs, or None for plain MSE."""
+    if name not in IK_FAMILY or net.spec.unseen_weight >= 1.0:
+        return None
+    basis = observable.tip_directions(*_recorded(ds, ds.train), net.y_std.double().numpy())
+    return observable.loss_matrix(basis, net.spec.unseen_weight)
+
+
+def task_space(name: str, net: SeqNet, fir: Fir, fk: SeqNet, ds: dsmod.Dataset) -> dict[str, Any]:
+    """An IK's pressures scored where they matter: the tip the FK puts them at against the
+    recorded tip of the same tick, per test set, for the net and the FIR (pressures clipped
+    to the training range), beside the FK's own error on the recorded pressures."""
+    kpa, _ = _recorded(ds, ds.train)
+    lo, hi = kpa.min(axis=0), kpa.max(axis=0)
+    sets: dict[str, list[dict[str, float]]] = {"net": [], "fir": [], "recorded": []}
+    for i in ds.test:
+        x, p_rec = dsmod.pairs(name, ds.sets[i])
+        tip = ds.sets[i].tip[: len(x)]
+        for key, p in (("net", net.run(x)), ("fir", fir.predict(x)), ("recorded", p_rec)):
+            reached = fk.run(np.clip(p, lo, hi))
+            sets[key].append(rmse_dict("fk", rmse_per_output(reached, tip)))
+    mean = {
+        k: {a: float(np.mean([s[a] for s in v])) for a in ("y_mm", "z_mm")} for k, v in sets.items()
+    }
+    return {
+        "through": "fk",
+        "net_mm": mean["net"],
+        "fir_mm": mean["fir"],
+        "recorded_mm": mean["recorded"],
+        "ratio": {a: mean["net"][a] / mean["fir"][a] for a in ("y_mm", "z_mm")},
+    }
+
+
 def train_recorded(
     name: str,
     ds: dsmod.Dataset,
@@ -160,10 +221,12 @@ def train_recorded(
     spec: NetSpec | None = None,
     log: Log = print,
     start: SeqNet | None = None,
+    fk: SeqNet | None = None,
 ) -> dict[str, Any]:
     """Train one of FK / IK / IKP / IK-GRU on the data set; save ``run/<name>.pt``.
     With ``start`` (`tailctl.learn.warmstart`), fine-tune that net (its sizes and
-    normalisation) instead of a new one."""
+    normalisation) instead of a new one. An IK-family net is also scored in task space
+    through ``fk`` (default: the run's FK checkpoint, when there is one)."""
     train_pairs = [dsmod.pairs(name, ds.sets[i]) for i in ds.train]
     test_pairs = [dsmod.pairs(name, ds.sets[i]) for i in ds.test]
     parts = [dsmod.split_validation(x, y, VAL_FRACTION) for x, y in train_pairs]
@@ -178,13 +241,30 @@ def train_recorded(
         spec or DEFAULT[name],
     )
     cfg = fine_tuning(cfg, start, name, *fit_pairs[0])
-    hist = fit(net, fit_pairs, train_pairs, cfg, log, label=name, val_from=val_from)
+    weight = ik_loss_weight(name, net, ds)
+    if weight is not None:
+        log(
+            f"{name}: loss weight {net.spec.unseen_weight:g} on the pressure directions the "
+            "tip does not show"
+        )
+    hist = fit(net, fit_pairs, train_pairs, cfg, log, name, val_from, weight)
     test_sets = [rmse_dict(name, stream_rmse(net, x, y)) for x, y in test_pairs]
+    fir = fit_fir(train_pairs)
+    baseline = fir_baseline(name, fir, [[p] for p in test_pairs], test_sets)
+    if name in IK_FAMILY:
+        tip_basis = observable.tip_directions(*_recorded(ds, ds.train))
+        mean = np.concatenate([y for _, y in train_pairs]).mean(axis=0)
+        baseline["unseen_kpa"] = observable.unseen_spread(
+            [y for _, y in test_pairs], mean, tip_basis
+        )
+        judge = fk if fk is not None else _run_fk(run)
+        if judge is not None:
+            baseline["task_space"] = task_space(name, net, fir, judge, ds)
     info = {
         "name": name,
         "train_rmse": rmse_dict(name, _pooled_rmse(net, train_pairs)),
         "test_rmse_sets": test_sets,
-        "baseline": fir_baseline(name, train_pairs, [[p] for p in test_pairs], test_sets),
+        "baseline": baseline,
         "data": data_info(ds),
         "command": command,
         "x_check": test_pairs[0][0][:200],
@@ -193,6 +273,8 @@ def train_recorded(
     save_checkpoint(run / f"{name}.pt", net, info)
     log(f"{name}: train {info['train_rmse']}  test {info['test_rmse_sets']}")
     log(versus_baseline(name, info))
+    if "unseen_kpa" in baseline:
+        log(ik_floor_line(name, baseline))
     return info
 
 
@@ -205,10 +287,12 @@ def train_pcomp(
     spec: NetSpec | None = None,
     log: Log = print,
     start: SeqNet | None = None,
+    fk: SeqNet | None = None,
 ) -> dict[str, Any]:
-    """ΔP targets through the frozen FK and IK of ``run``, then P-comp on (E_T → ΔP),
-    fine-tuning ``start`` if given."""
-    fk, _ = load_checkpoint(run / "fk.pt")
+    """ΔP targets through the frozen FK (``fk``, default the run's) and IK of ``run``, then
+    P-comp on (E_T → ΔP), fine-tuning ``start`` if given."""
+    if fk is None:
+        fk, _ = load_checkpoint(run / "fk.pt")
     ik, _ = load_checkpoint(run / "ik.pt")
     tips = np.concatenate([ds.sets[i].tip for i in ds.train])
     ws = pcomp.Workspace.from_tips(tips)
@@ -254,7 +338,7 @@ def train_pcomp(
         "name": "pcomp",
         "train_rmse": rmse_dict("pcomp", _pooled_rmse(net, fit_pairs)),
         "test_rmse_sets": test_sets,
-        "baseline": fir_baseline("pcomp", fit_pairs, [seqs(test_i)], test_sets),
+        "baseline": fir_baseline("pcomp", fit_fir(fit_pairs), [seqs(test_i)], test_sets),
         "data": {
             **data_info(ds),
             "trajectories": n,

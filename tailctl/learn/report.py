@@ -55,6 +55,16 @@ def baselines(infos: dict[str, dict[str, Any]]) -> dict[str, dict[str, dict[str,
     return out
 
 
+def ik_floor(infos: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per IK-family net: its pressure RMSE's floor, and its pressures scored in task space."""
+    out: dict[str, dict[str, Any]] = {}
+    for name, info in infos.items():
+        base = info["baseline"]
+        if "unseen_kpa" in base:
+            out[name] = {"unseen_kpa": base["unseen_kpa"], "task_space": base.get("task_space")}
+    return out
+
+
 def build(
     infos: dict[str, dict[str, Any]], seconds: dict[str, float], command: str
 ) -> dict[str, Any]:
@@ -72,6 +82,7 @@ def build(
         "test_mean": {k: test_mean(k) for k in rows},
         "paper_table_ii": PAPER_TABLE_II,
         "baselines": baselines(infos),
+        "ik_floor": ik_floor(infos),
         "goals": {
             "fk_test_mm_max": GOALS["fk_mm"],
             "ik_test_kpa_max": GOALS["ik_kpa"],
@@ -142,6 +153,34 @@ def markdown(rep: dict[str, Any]) -> str:
             for k, v in keys.items()
         ]
     lines.append("")
+    floors = rep.get("ik_floor") or {}
+    if floors:
+        lines += [
+            "## The IK family: what the tip shows",
+            "",
+            "A 2-D tip shows two directions of pressure space; along the others the recorded "
+            "pressures are noise to any IK. Their spread is the floor of an IK's pressure RMSE "
+            "that guesses their mean. In task space, the tip the run's FK gives each "
+            "IK's pressures against the recorded tip (Y / Z, mm; the FK on the recorded "
+            "pressures is that judge's own error):",
+            "",
+            "| Net | Floor (kPa) | Net tip (mm) | FIR tip (mm) | Net / FIR | Recorded (mm) |",
+            "|---|---|---|---|---|---|",
+        ]
+        for name, f in floors.items():
+            ts = f["task_space"]
+            if ts is None:
+                lines.append(f"| {name} | {f['unseen_kpa']:.2f} | (no FK) | | | |")
+                continue
+
+            def yz(d: dict[str, float]) -> str:
+                return f"{d['y_mm']:.2f} / {d['z_mm']:.2f}"
+
+            lines.append(
+                f"| {name} | {f['unseen_kpa']:.2f} | {yz(ts['net_mm'])} | {yz(ts['fir_mm'])} "
+                f"| {yz(ts['ratio'])} | {yz(ts['recorded_mm'])} |"
+            )
+        lines.append("")
     if rep["pcomp"]:
         pc = rep["pcomp"]
         lines += [

@@ -86,15 +86,23 @@ def _tensor(a: np.ndarray) -> torch.Tensor:
 
 
 @torch.no_grad()
-def stream_mse(net: SeqNet, seqs: Sequence[Pair], scored_from: Sequence[int] = ()) -> float:
+def stream_mse(
+    net: SeqNet,
+    seqs: Sequence[Pair],
+    scored_from: Sequence[int] = (),
+    weight: torch.Tensor | None = None,
+) -> float:
     """Normalised MSE over whole sequences run from the zero state (the streaming mode),
-    sequence i scored from row ``scored_from[i]`` on (0 when not given)."""
+    sequence i scored from row ``scored_from[i]`` on (0 when not given), the error mapped
+    through ``weight`` [O, O] when given (the loss `fit` trains on)."""
     net.eval()
     total, count = 0.0, 0
     for i, (x, y) in enumerate(seqs):
         first = scored_from[i] if scored_from else 0
         yn, _ = net.forward_normalised(net.normalise_x(_tensor(x)[None]), net.zero_state(1))
         err = yn[0, first:] - net.normalise_y(_tensor(y[first:]))
+        if weight is not None:
+            err = err @ weight
         total += float((err**2).sum())
         count += err.numel()
     return total / max(count, 1)
@@ -115,9 +123,17 @@ def fit(
     log: Log = print,
     label: str = "",
     val_from: Sequence[int] = (),
+    output_weight: np.ndarray | None = None,
 ) -> History:
     """Train ``net`` on ``train``; validate on ``val`` (each scored from ``val_from[i]``, so a
-    validation part can run as the continuation of its set, as the daemon would see it)."""
+    validation part can run as the continuation of its set, as the daemon would see it).
+    ``output_weight`` [O, O]: train and validate on the error mapped through it
+    (`tailctl.learn.observable.loss_matrix`); None: plain MSE."""
+    weight = None if output_weight is None else _tensor(output_weight)
+
+    def score(seqs: Sequence[Pair], scored_from: Sequence[int] = ()) -> float:
+        return stream_mse(net, seqs, scored_from, weight)
+
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     lr = cfg.lr or net.spec.lr
@@ -137,7 +153,7 @@ def fit(
         scores = []
         for w, b in starts:
             net.set_linear(w, b)
-            scores.append(stream_mse(net, val, val_from))
+            scores.append(score(val, val_from))
         pick = int(np.argmin(scores))
         net.set_linear(*starts[pick])
         hist.best_val = scores[pick]
@@ -147,12 +163,12 @@ def fit(
             f"{RIDGE_ALPHAS[pick]:g}  val {hist.best_val:.4f}  (val by penalty {tried})"
         )
     elif cfg.keep_start:
-        hist.best_val = stream_mse(net, val, val_from)
+        hist.best_val = score(val, val_from)
         log(f"{label} epoch   0  the net fine-tuning starts from  val {hist.best_val:.4f}")
         if net.linear is None:
             kept = {k: v.clone() for k, v in net.state_dict().items()}
             net.refit_output(list(train))
-            refit = stream_mse(net, val, val_from)
+            refit = score(val, val_from)
             better = refit < hist.best_val
             log(
                 f"{label} epoch   0  read-out refitted to this data  val {refit:.4f}"
@@ -188,13 +204,15 @@ def fit(
                 if skip >= pred.shape[1]:
                     continue
                 err = pred[:, skip:] - yb[:, w + skip : w + cfg.window_ticks]
+                if weight is not None:
+                    err = err @ weight
                 loss = torch.mean(err**2)
                 opt.zero_grad()
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.clip)
                 opt.step()
                 losses.append(loss.item())
-        val_mse = stream_mse(net, val, val_from)
+        val_mse = score(val, val_from)
         sched.step(val_mse)
         hist.epochs = epoch
         hist.train.append(float(np.mean(losses)))

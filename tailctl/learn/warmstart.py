@@ -72,6 +72,7 @@ def _from_layers(name: str, net: LoadedNet, layers: PlainLayers) -> SeqNet:
         lr=base.lr,
         cell=cell,
         dropout=float(arch.get("dropout", 0.5)),
+        unseen_weight=float(arch.get("unseen_weight", 1.0)),
     )
     seq = SeqNet(spec, layers.x_mean, layers.x_std, layers.y_mean, layers.y_std)
     _set_rnn(seq, layers.w, layers.r, layers.b, layers.op)

@@ -39,7 +39,9 @@ JSON keys (``format == "tailctl-model/1"``)::
                     linear path, a causal FIR of D ticks on the cell's F + P inputs added
                     to the output, keeping the last D − 1 of them (M = (D − 1)·(F + P)
                     numbers, the play outputs among them) as state; 0 for none, then
-                    M = P (`tailctl.learn.nets`)
+                    M = P (`tailctl.learn.nets`); "unseen_weight": the IK family's loss
+                    weight on the pressure directions the tip does not show (1: plain MSE;
+                    absent in files made before it existed; `tailctl.learn.observable`)
     inputs          list of feature names in order, length F, e.g. FK ["p0_kpa", …, "p9_kpa"]
                     (kPa abs, channel k), IK/IKP ["y_mm", "z_mm"], P-comp ["ey_mm", "ez_mm"]
                     (target minus FK estimate)
@@ -66,7 +68,12 @@ JSON keys (``format == "tailctl-model/1"``)::
                     (`tailctl.learn.baseline`): {"kind": "fir", "taps": int, "inputs": what
                     its history is of, "test_rmse": {same keys}, "test_rmse_sets": [...],
                     "ratio": {key: net test RMSE / FIR test RMSE}}; {} when not fitted
-                    (P-comp: its targets are optimised, there is no recorded history)
+                    (P-comp: its targets are optimised, there is no recorded history).
+                    IK family, also "unseen_kpa": the test pressures' spread along the
+                    directions the tip does not show (the floor of an IK that guesses their
+                    mean), and, when an FK was at hand, "task_space": {"through": "fk",
+                    "net_mm", "fir_mm", "recorded_mm": {"y_mm", "z_mm"}, "ratio"}: the tip
+                    error the FK gives the net's, the FIR's and the recorded pressures.
     command         the exact command line that produced the files
     created         ISO-8601 UTC; tailctl_version; torch_version
 
