@@ -85,3 +85,26 @@ def test_a_tight_bound_is_respected_even_when_the_optimum_lies_beyond_it(nets):
     assert float(dp.abs().max()) <= 2.0 + 1e-6
     assert float(dp.abs().max()) == pytest.approx(2.0, abs=1e-3)  # the bound is active
     assert ran == 20 and float(end.mean()) < float(start.mean())
+
+
+def test_pcomp_training_stops_at_its_epoch_cap(nets, tmp_path):
+    """P-comp trains at most `PcompConfig.max_epochs` however long the others may train:
+    trained to its validation optimum it tracked worse in closed loop (models/README.md)."""
+    from tailctl.learn import pipeline
+    from tailctl.learn.dataset import Dataset, SetData
+
+    fk, ik, _ = nets
+    rng = np.random.default_rng(5)
+    sets = []
+    for k in range(3):
+        kpa, tip = _synthetic_tail(400, rng)
+        sets.append(SetData(f"set-{k}", kpa, tip, np.full_like(kpa, np.nan)))
+    pipeline.save_checkpoint(tmp_path / "ik.pt", ik, {"name": "ik"})
+    cfg = TrainConfig(max_epochs=50, patience=50, stream_ticks=32, window_ticks=32, batch=8)
+    pcfg = pipeline.PcompConfig(trajectories=6, ticks=64, dp_epochs=3, max_epochs=2)
+    small = dataclasses.replace(TABLE_I["pcomp"], hidden=8, fc1=8)
+    info = pipeline.train_pcomp(
+        Dataset(sets, test=[2]), tmp_path, cfg, pcfg, "test", small, lambda _m: None, fk=fk
+    )
+    assert info["history"]["epochs"] == 2
+    assert pipeline.PcompConfig().max_epochs == 25

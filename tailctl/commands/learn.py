@@ -385,8 +385,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         "--recipe",
         choices=("default", "table1"),
         default="default",
-        help="net configuration: 'default' (play front end, Adam 0.003, no dropout: the "
-        "measured best) or 'table1' (the paper's Table I, for comparison)",
+        help="net configuration: 'default' (the measured best: the estimator's play front "
+        "end and linear path, the IK family's loss weighted to what the tip shows) or "
+        "'table1' (the paper's Table I, for comparison)",
     )
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--max-epochs", type=int, default=200)

@@ -44,6 +44,10 @@ class PcompConfig:
     batch: int = 100
     test_fraction: float = 0.1
     p_limits: tuple[float, float] = (40.0, 210.0)
+    # Measured in closed loop on the twin (models/README.md): P-comps trained to their
+    # validation optimum (59–130 epochs) tracked worse than ones stopped near epoch 22,
+    # which fit the FK's own errors less. A cap below `TrainConfig.max_epochs`.
+    max_epochs: int = 25
 
 
 def rmse_dict(name: str, err_rms: np.ndarray) -> dict[str, float]:
@@ -325,6 +329,7 @@ def train_pcomp(
         spec or DEFAULT["pcomp"],
     )
     cfg = fine_tuning(cfg, start, "pcomp", *fit_pairs[0])
+    cfg = dataclasses.replace(cfg, max_epochs=min(cfg.max_epochs, pcfg.max_epochs))
     hist = fit(net, fit_pairs, seqs(val_i), cfg, log, label="pcomp")
     fam_stats = {
         fam: {
