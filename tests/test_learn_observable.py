@@ -14,6 +14,7 @@ from tailctl.learn import observable, pipeline
 from tailctl.learn.dataset import Dataset, SetData
 from tailctl.learn.nets import DEFAULT, NetSpec
 from tailctl.learn.train import TrainConfig, fit, stream_mse
+from tailctl.ppc.models import SHIPPED_MODELS
 
 GAIN = np.array([[1.0, 0.0], [0.5, 1.0], [0.0, -1.0], [-0.5, 0.5], [0.0, 0.0], [0.2, 0.0]])
 
@@ -152,3 +153,12 @@ def test_train_all_refuses_an_outside_fk(tmp_path: Path, capsys: pytest.CaptureF
     code = main(["train", "all", "--data", str(data), "--run", str(tmp_path), "--fk", "models"])
     assert code == 2
     assert "--fk is for one net" in capsys.readouterr().err
+
+
+def test_an_fk_of_another_channel_count_is_one_line(tmp_path: Path, capsys) -> None:
+    ds = _tail_sets(n_sets=2, ticks=100)  # six channels; the shipped FK takes ten
+    data = tmp_path / "d.npz"
+    ds.save(data)
+    args = ["train", "ik", "--data", str(data), "--run", str(tmp_path), "--fk", str(SHIPPED_MODELS)]
+    assert main(args) == 2
+    assert "its FK takes 10 pressures" in capsys.readouterr().err

@@ -254,6 +254,11 @@ def _train(args: argparse.Namespace) -> int:
     if args.fk and args.net == "all":
         raise UsageError("train all: --fk is for one net (train all trains its own FK)")
     fk = warmstart.start_net(args.fk, "fk") if args.fk else None
+    if fk is not None and fk.n_in != len(ds.pressure_names):
+        raise UsageError(
+            f"--fk {args.fk}: its FK takes {fk.n_in} pressures, {args.data} has "
+            f"{len(ds.pressure_names)}"
+        )
     infos, seconds = {}, {}
     t_all = time.monotonic()
     for name in names:
