@@ -3,10 +3,10 @@
 N pressures drive a 2-D tip, so N − 2 directions of pressure space hardly move it (equal
 pressure in a segment's chambers only stiffens it, and the tip cannot tell which segment
 bent). A recording's pressures vary along those directions too, and no IK can read them off
-the tip: as targets they are noise. Measured on the paper's 18 twin sets, the recorded
-pressures spread 8.0 kPa (per channel) along the eight hidden directions and 5.1 kPa along
-the two that move the tip; the FIR's IK error is 8.41 kPa in the hidden ones and 0.58 in
-the two others, and the Table I LSTM's 8.57 and 0.91 (models/README.md).
+the tip: as targets they are noise. On 18 sets of one held-out twin tail the FIR's IK error
+was 8.41 kPa (per channel) along the eight hidden directions and 0.58 along the two that
+move the tip, the Table I LSTM's 8.57 and 0.91; on four data sets the FIR comes within 1 %
+of the floor below (models/README.md).
 
 So the two directions come from a static ridge FK fitted on the training sets, and they are
 used twice: the IK family's loss weights its error off them by `NetSpec.unseen_weight` (the
