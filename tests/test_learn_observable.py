@@ -12,7 +12,7 @@ import torch
 from tailctl.cli import main
 from tailctl.learn import observable, pipeline
 from tailctl.learn.dataset import Dataset, SetData
-from tailctl.learn.nets import DEFAULT, NetSpec
+from tailctl.learn.nets import DEFAULT, NetSpec, build
 from tailctl.learn.train import TrainConfig, fit, stream_mse
 from tailctl.ppc.models import SHIPPED_MODELS
 
@@ -124,8 +124,6 @@ def test_the_weighted_loss_is_what_training_scores() -> None:
     torch.manual_seed(0)
     ds = _tail_sets(n_sets=2, ticks=200)
     x, y = ds.sets[0].tip, ds.sets[0].kpa
-    from tailctl.learn.nets import build
-
     net = build("ik", x, y, NetSpec(4, 4, 0.01))
     keep_first = np.zeros((6, 6))
     keep_first[0, 0] = 1.0

@@ -182,21 +182,22 @@ def _recorded(ds: dsmod.Dataset, idx: Sequence[int]) -> tuple[np.ndarray, np.nda
     )
 
 
-def ik_loss_weight(name: str, net: SeqNet, ds: dsmod.Dataset) -> np.ndarray | None:
-    """The IK family's loss matrix (`tailctl.learn.observable`) in the net's normalised
-    outputs, or None for plain MSE."""
-    if name not in IK_FAMILY or net.spec.unseen_weight >= 1.0:
+def ik_loss_weight(net: SeqNet, kpa: np.ndarray, tip: np.ndarray) -> np.ndarray | None:
+    """An IK-family net's loss matrix (`tailctl.learn.observable`) in its normalised outputs,
+    from the training sets' pressures and tip, or None for plain MSE."""
+    if net.spec.unseen_weight >= 1.0:
         return None
-    basis = observable.tip_directions(*_recorded(ds, ds.train), net.y_std.double().numpy())
+    basis = observable.tip_directions(kpa, tip, net.y_std.double().numpy())
     return observable.loss_matrix(basis, net.spec.unseen_weight)
 
 
-def task_space(name: str, net: SeqNet, fir: Fir, fk: SeqNet, ds: dsmod.Dataset) -> dict[str, Any]:
+def task_space(
+    name: str, net: SeqNet, fir: Fir, fk: SeqNet, ds: dsmod.Dataset, train_kpa: np.ndarray
+) -> dict[str, Any]:
     """An IK's pressures scored where they matter: the tip the FK puts them at against the
     recorded tip of the same tick, per test set, for the net and the FIR (pressures clipped
-    to the training range), beside the FK's own error on the recorded pressures."""
-    kpa, _ = _recorded(ds, ds.train)
-    lo, hi = kpa.min(axis=0), kpa.max(axis=0)
+    to the range of ``train_kpa``), beside the FK's own error on the recorded pressures."""
+    lo, hi = train_kpa.min(axis=0), train_kpa.max(axis=0)
     sets: dict[str, list[dict[str, float]]] = {"net": [], "fir": [], "recorded": []}
     for i in ds.test:
         x, p_rec = dsmod.pairs(name, ds.sets[i])
@@ -245,7 +246,8 @@ def train_recorded(
         spec or DEFAULT[name],
     )
     cfg = fine_tuning(cfg, start, name, *fit_pairs[0])
-    weight = ik_loss_weight(name, net, ds)
+    recorded = _recorded(ds, ds.train) if name in IK_FAMILY else None
+    weight = None if recorded is None else ik_loss_weight(net, *recorded)
     if weight is not None:
         log(
             f"{name}: loss weight {net.spec.unseen_weight:g} on the pressure directions the "
@@ -255,15 +257,15 @@ def train_recorded(
     test_sets = [rmse_dict(name, stream_rmse(net, x, y)) for x, y in test_pairs]
     fir = fit_fir(train_pairs)
     baseline = fir_baseline(name, fir, [[p] for p in test_pairs], test_sets)
-    if name in IK_FAMILY:
-        tip_basis = observable.tip_directions(*_recorded(ds, ds.train))
+    if recorded is not None:
+        tip_basis = observable.tip_directions(*recorded)
         mean = np.concatenate([y for _, y in train_pairs]).mean(axis=0)
         baseline["unseen_kpa"] = observable.unseen_spread(
             [y for _, y in test_pairs], mean, tip_basis
         )
         judge = fk if fk is not None else _run_fk(run)
         if judge is not None:
-            baseline["task_space"] = task_space(name, net, fir, judge, ds)
+            baseline["task_space"] = task_space(name, net, fir, judge, ds, recorded[0])
     info = {
         "name": name,
         "train_rmse": rmse_dict(name, _pooled_rmse(net, train_pairs)),

@@ -104,6 +104,10 @@ def build(
     }
 
 
+def _yz(d: dict[str, float]) -> str:
+    return f"{d['y_mm']:.2f} / {d['z_mm']:.2f}"
+
+
 def markdown(rep: dict[str, Any]) -> str:
     cols = rep["columns"]
     labels = {
@@ -153,7 +157,7 @@ def markdown(rep: dict[str, Any]) -> str:
             for k, v in keys.items()
         ]
     lines.append("")
-    floors = rep.get("ik_floor") or {}
+    floors = rep["ik_floor"]
     if floors:
         lines += [
             "## The IK family: what the tip shows",
@@ -172,13 +176,9 @@ def markdown(rep: dict[str, Any]) -> str:
             if ts is None:
                 lines.append(f"| {name} | {f['unseen_kpa']:.2f} | (no FK) | | | |")
                 continue
-
-            def yz(d: dict[str, float]) -> str:
-                return f"{d['y_mm']:.2f} / {d['z_mm']:.2f}"
-
             lines.append(
-                f"| {name} | {f['unseen_kpa']:.2f} | {yz(ts['net_mm'])} | {yz(ts['fir_mm'])} "
-                f"| {yz(ts['ratio'])} | {yz(ts['recorded_mm'])} |"
+                f"| {name} | {f['unseen_kpa']:.2f} | {_yz(ts['net_mm'])} | {_yz(ts['fir_mm'])} "
+                f"| {_yz(ts['ratio'])} | {_yz(ts['recorded_mm'])} |"
             )
         lines.append("")
     if rep["pcomp"]:

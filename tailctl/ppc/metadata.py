@@ -67,8 +67,9 @@ JSON keys (``format == "tailctl-model/1"``)::
     baseline        the linear FIR the net was scored against on the same split
                     (`tailctl.learn.baseline`): {"kind": "fir", "taps": int, "inputs": what
                     its history is of, "test_rmse": {same keys}, "test_rmse_sets": [...],
-                    "ratio": {key: net test RMSE / FIR test RMSE}}; {} when not fitted
-                    (P-comp: its targets are optimised, there is no recorded history).
+                    "ratio": {key: net test RMSE / FIR test RMSE}}; {} in files made
+                    before the baseline existed (P-comp's FIR maps its input history, the
+                    tip error, to the optimised ΔP on P-comp's own split).
                     IK family, also "unseen_kpa": the test pressures' spread along the
                     directions the tip does not show (the floor of an IK that guesses their
                     mean), and, when an FK was at hand, "task_space": {"through": "fk",
