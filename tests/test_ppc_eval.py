@@ -153,3 +153,81 @@ def test_bench_reports_the_documented_keys(models_dir: Path) -> None:
     assert figures["ratio"] == pytest.approx(
         figures["window_median_us"] / figures["stream_median_us"], rel=0.02
     )
+
+
+def test_noise_draws_repeat_the_feedback_rows_only() -> None:
+    """Each draw repeats every feedback run of the default mode (with the default twin's open
+    loop, so the `off` figure has its draws too); the paper's tables keep one draw."""
+    one = list(evaluate.suite())
+    three = list(evaluate.suite(noise_draws=3))
+    assert {i.noise for i in one} == {0}
+    assert [i for i in three if i.noise == 0] == one
+    repeated = [i for i in three if i.noise > 0]
+    assert {i.mode for i in repeated} == {"ppc-ahead"}
+    shaped = [i for i in one if i.case.shape not in evaluate.SWEEPS]
+    feedback_runs = [i for i in shaped if i.mode == "ppc-ahead"]
+    assert len(repeated) == 2 * len(feedback_runs)
+    assert {(i.case, i.feedback, i.tail) for i in repeated} == {
+        (i.case, i.feedback, i.tail) for i in feedback_runs
+    }
+
+
+def _run(
+    noise: int,
+    error_mm: float,
+    feedback: str = "mocap",
+    mode: str = "ppc-ahead",
+    shape: str = "square",
+) -> evaluate.Run:
+    """A closed-loop run at 85 mm/s whose Z is off by ``error_mm`` throughout: its nRMSE is
+    ``error_mm`` / 2 %."""
+    target = np.zeros((50, 2))
+    achieved = target + np.array([0.0, error_mm])
+    case = evaluate.Case(shape, 85.0)
+    return evaluate.Run("closed_loop", case, mode, "ik", target, achieved, feedback, noise=noise)
+
+
+def test_feedback_summary_is_the_worst_over_draws_and_the_mean_of_each_draws_worst() -> None:
+    # Draw 2's worst is its hexagon: the mean is over each draw's worst, not over runs.
+    runs = [_run(0, 2.0), _run(1, 3.0), _run(2, 1.0), _run(2, 4.0, shape="hexagon")]
+    (row,) = report.feedback_summary(runs)
+    assert row["draws"] == 3 and row["runs"] == 4
+    assert row["worst_nrmse_pct"] == pytest.approx(2.0)
+    assert row["mean_worst_nrmse_pct"] == pytest.approx((1.0 + 1.5 + 2.0) / 3)
+    assert "| default | mocap | non-static | 3 | 4 | 2.00 | 1.50 |" in report.markdown(runs)
+
+
+def test_open_loop_tables_keep_the_first_noise_draw() -> None:
+    """A later draw of the open loop feeds the feedback summary, never Table III's figures."""
+    runs = [_run(0, 2.0, "off", "ppc"), _run(1, 9.0, "off", "ppc")]
+    assert report.summary(runs)["closed_loop"]["ppc_nrmse_max_pct"] == pytest.approx(1.0)
+    assert "(noise 1)" in report.markdown(runs)
+
+
+def test_a_noise_draw_is_the_twins_seed(models_dir: Path) -> None:
+    """Draws differ only in the twin's sensor and camera noise: another draw, another run;
+    the same draw, the same run."""
+    models = load_models(models_dir)
+    cfg = with_backend(load(None), "mock")
+    case = evaluate.Case("circle", 85.0, loops=1)
+    a, b, again = (
+        evaluate.closed_loop(cfg, models, case, "ppc", feedback="mocap", seed=s) for s in (0, 1, 0)
+    )
+    assert (a.noise, b.noise) == (0, 1)
+    assert not np.array_equal(a.achieved, b.achieved)
+    np.testing.assert_array_equal(a.achieved, again.achieved)
+    assert a.row()["noise"] == 0 and b.row()["noise"] == 1
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--sim", "--noise-draws", "0"], "--noise-draws must be at least 1, got 0"),
+        (["--noise-draws", "2"], "--noise-draws draws the twin's noise: add --sim"),
+    ],
+)
+def test_eval_refuses_noise_draws_it_cannot_run(
+    args: list[str], message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["eval", *args]) == 2
+    assert message in capsys.readouterr().err

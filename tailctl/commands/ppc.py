@@ -43,6 +43,10 @@ def _eval(args: argparse.Namespace) -> int:
 
     if args.coordinated and not args.sim:
         raise UsageError("--coordinated runs on the twin: add --sim")
+    if args.noise_draws < 1:
+        raise UsageError(f"--noise-draws must be at least 1, got {args.noise_draws}")
+    if args.noise_draws > 1 and not args.sim:
+        raise UsageError("--noise-draws draws the twin's noise: add --sim")
 
     directory = _models_path(args)
     models = load_models(directory)
@@ -77,7 +81,9 @@ def _eval(args: argparse.Namespace) -> int:
 
     try:
         held_out = "held-out" if args.tail is None else f"tail-{args.tail}"
-        runs = evaluate.run_suite(models, cfg, _speeds(args.speeds), args.loops, progress, held_out)
+        runs = evaluate.run_suite(
+            models, cfg, _speeds(args.speeds), args.loops, progress, held_out, args.noise_draws
+        )
     except (ModelError, PipelineError) as exc:
         print(f"tailctl: eval: {exc}", file=sys.stderr)
         return EXIT_FAULT
@@ -236,6 +242,14 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         metavar="SEED",
         help="--sim: the closed-loop rows off the default twin run on the tail that "
         "`record --sim --tail SEED` records (e.g. the one fine-tuned on), not the held-out one",
+    )
+    ev.add_argument(
+        "--noise-draws",
+        type=int,
+        default=1,
+        metavar="N",
+        help="--sim: run the feedback rows on N draws of the twin's sensor and camera noise; "
+        "the summary gives the worst over all and the mean of each draw's worst (default 1)",
     )
     ev.set_defaults(func=_eval)
     needs_extra(ev, "sim")  # the report's plots, and the twin for --sim

@@ -67,6 +67,7 @@ class Run:
     achieved: np.ndarray
     feedback: str = "off"  # what the aims were corrected from: off | estimate | mocap
     tail: str = "default"  # the twin's parameters: default | held-out
+    noise: int = 0  # the twin's draw of sensor and camera noise (its seed)
 
     def row(self) -> dict[str, object]:
         ry, rz = scoring.rmse_yz(self.target, self.achieved)
@@ -81,6 +82,7 @@ class Run:
             "ik": self.ik,
             "feedback": self.feedback,
             "tail": self.tail,
+            "noise": self.noise,
         }
 
 
@@ -220,6 +222,7 @@ def closed_loop(
         achieved[p.scored],
         feedback,
         tail,
+        seed,
     )
 
 
@@ -259,6 +262,7 @@ class Item:
     ik: str = "ik"
     feedback: str = "off"
     tail: str = "default"
+    noise: int = 0
 
 
 def suite(
@@ -266,11 +270,14 @@ def suite(
     loops: int = 3,
     default_mode: str = "ppc-ahead",
     held_out: str = "held-out",
+    noise_draws: int = 1,
 ) -> Iterator[Item]:
     """The whole evaluation, in report order: every mode open loop (the paper's Table III and
     the baselines), then the default mode with feedback from the FK estimate and from mocap,
     on the default twin and on a tail no training set had (``held_out``: see
-    `twin_params`)."""
+    `twin_params`). The feedback runs are repeated on ``noise_draws`` draws of the twin's
+    sensor and camera noise: a bang-bang loop amplifies small differences, and one draw moves
+    a figure by a few hundredths of a point."""
     for shape in NON_STATIC:
         for speed in speeds:
             case = Case(shape, speed, loops)
@@ -290,9 +297,10 @@ def suite(
     for tail in ("default", held_out):
         for case in shaped:
             for feedback in SOURCES:
-                if tail == "default" and feedback == "off":
-                    continue  # already above
-                yield Item(case, default_mode, feedback=feedback, tail=tail)
+                for noise in range(noise_draws):
+                    if tail == "default" and feedback == "off" and noise == 0:
+                        continue  # already above
+                    yield Item(case, default_mode, feedback=feedback, tail=tail, noise=noise)
 
 
 def run_suite(
@@ -302,19 +310,22 @@ def run_suite(
     loops: int = 3,
     progress: Callable[[Run], None] | None = None,
     held_out: str = "held-out",
+    noise_draws: int = 1,
 ) -> list[Run]:
     """FK-sim for every open-loop case on the default tail; closed loop for every item too
-    when ``cfg`` is given (``--sim``).
+    when ``cfg`` is given (``--sim``), the feedback items on ``noise_draws`` noise draws.
 
     Items whose models are not in ``models`` (no GRU variant, no linear map) are left out.
     """
     runs: list[Run] = []
     default_mode = (cfg or Config()).ppc.mode
-    for item in suite(speeds, loops, default_mode, held_out):
+    if noise_draws < 1:
+        raise ValueError(f"noise draws must be at least 1, got {noise_draws}")
+    for item in suite(speeds, loops, default_mode, held_out, noise_draws):
         if models.why_not(item.mode, item.ik) is not None:
             continue
         here = []
-        if item.feedback == "off" and item.tail == "default":
+        if item.feedback == "off" and item.tail == "default" and item.noise == 0:
             here.append(fk_sim(models, item.case, item.mode, item.ik, cfg))
         if cfg is not None:
             here.append(
@@ -324,6 +335,7 @@ def run_suite(
                     item.case,
                     item.mode,
                     item.ik,
+                    seed=item.noise,
                     feedback=item.feedback,
                     tail=item.tail,
                 )

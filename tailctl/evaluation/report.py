@@ -34,17 +34,21 @@ def _label(row: dict[str, Any]) -> str:
         label += f" + {row['feedback']}"
     if row.get("tail", "default") != "default":
         label += f" [{row['tail']}]"
+    if row.get("noise", 0):
+        label += f" (noise {row['noise']})"
     return label
 
 
 def _open_loop(r: Run) -> bool:
-    """The paper's comparison: no task-space feedback, the default twin."""
-    return r.feedback == "off" and r.tail == "default"
+    """The paper's comparison: no task-space feedback, the default twin, its first noise
+    draw."""
+    return r.feedback == "off" and r.tail == "default" and r.noise == 0
 
 
 def feedback_summary(runs: Sequence[Run]) -> list[dict[str, Any]]:
     """Worst nRMSE of the feedback runs' mode per tail and feedback, non-static and
-    quasi-static apart (the acceptance figures of the closed loop)."""
+    quasi-static apart (the acceptance figures of the closed loop): over every noise draw,
+    and the mean over the draws of each draw's worst."""
     modes = {r.mode for r in runs if r.feedback != "off"}
     out = []
     tails = sorted({r.tail for r in runs}, key=lambda t: (t != "default", t))
@@ -52,7 +56,7 @@ def feedback_summary(runs: Sequence[Run]) -> list[dict[str, Any]]:
         for feedback in SOURCES:
             for kind, shapes in (("non-static", NON_STATIC), ("quasi-static", QUASI_STATIC)):
                 got = [
-                    r.row()["nrmse_pct"]
+                    (r.noise, float(r.row()["nrmse_pct"]))
                     for r in runs
                     if r.where == "closed_loop"
                     and r.mode in modes
@@ -61,12 +65,18 @@ def feedback_summary(runs: Sequence[Run]) -> list[dict[str, Any]]:
                     and r.case.shape in shapes
                 ]
                 if got:
+                    per_draw: dict[int, float] = {}
+                    for noise, v in got:
+                        per_draw[noise] = max(v, per_draw.get(noise, v))
+                    worsts = list(per_draw.values())
                     out.append(
                         {
                             "tail": tail,
                             "feedback": feedback,
                             "shapes": kind,
-                            "worst_nrmse_pct": round(max(got), 2),
+                            "worst_nrmse_pct": round(max(worsts), 2),
+                            "mean_worst_nrmse_pct": round(float(np.mean(worsts)), 2),
+                            "draws": len(per_draw),
                             "runs": len(got),
                         }
                     )
@@ -174,7 +184,8 @@ def markdown(runs: Sequence[Run], bench: dict[str, Any] | None = None) -> str:
         for shape, speed in sorted({(k[0], k[1]) for k in red}):
             cells = " | ".join(str(red.get((shape, speed, m), "–")) for m in AIMED)
             lines.append(f"| {shape} | {speed:g} | {cells} |")
-        hyst = s[where]["hysteresis_pct"]
+        # A report of feedback runs alone has no open-loop figures for this place.
+        hyst = s[where]["hysteresis_pct"] if where in s else {}
         if hyst:
             lines += ["", "Hysteresis rate of the reciprocating sweeps (paper §IV.E):", ""]
             lines += [f"- {k}: {v} %" for k, v in hyst.items()]
@@ -183,12 +194,13 @@ def markdown(runs: Sequence[Run], bench: dict[str, Any] | None = None) -> str:
         lines += [
             "## Task-space feedback (closed loop, the default mode)",
             "",
-            "| tail | feedback | shapes | runs | worst nRMSE % |",
-            "|---|---|---|---:|---:|",
+            "| tail | feedback | shapes | noise draws | runs | worst nRMSE % | "
+            "mean of each draw's worst % |",
+            "|---|---|---|---:|---:|---:|---:|",
         ]
         lines += [
-            f"| {x['tail']} | {x['feedback']} | {x['shapes']} | {x['runs']} | "
-            f"{x['worst_nrmse_pct']:.2f} |"
+            f"| {x['tail']} | {x['feedback']} | {x['shapes']} | {x['draws']} | {x['runs']} | "
+            f"{x['worst_nrmse_pct']:.2f} | {x['mean_worst_nrmse_pct']:.2f} |"
             for x in s["feedback"]
         ]
         lines.append("")
@@ -255,6 +267,7 @@ def write(runs: Sequence[Run], out: Path, bench: dict[str, Any] | None = None) -
                 for r in runs
                 if r.where == where
                 and r.tail == "default"
+                and r.noise == 0
                 and r.case.shape == shape
                 and r.mode in ("ik-only", *AIMED)
                 and r.ik != "ik_gru"
