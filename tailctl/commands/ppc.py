@@ -16,9 +16,9 @@ from tailctl.cli import (
     config_from_args,
     needs_extra,
 )
-from tailctl.config import with_backend
+from tailctl.config import Config, with_backend
 from tailctl.ppc.models import ModelError, models_dir
-from tailctl.ppc.pipeline import MODES, PipelineError, load_models
+from tailctl.ppc.pipeline import MODES, Models, PipelineError, load_models
 
 
 def _models_path(args: argparse.Namespace) -> Path:
@@ -47,6 +47,10 @@ def _eval(args: argparse.Namespace) -> int:
         raise UsageError(f"--noise-draws must be at least 1, got {args.noise_draws}")
     if args.noise_draws > 1 and not args.sim:
         raise UsageError("--noise-draws draws the twin's noise: add --sim")
+    if args.oracle is not None and not args.sim:
+        raise UsageError("--oracle re-runs cases on the twin: add --sim")
+    if args.oracle is not None and args.oracle < 1:
+        raise UsageError(f"--oracle wants at least 1 run, got {args.oracle}")
 
     directory = _models_path(args)
     models = load_models(directory)
@@ -65,6 +69,9 @@ def _eval(args: argparse.Namespace) -> int:
         assert cfg is not None
         rates = _speeds(args.rates, "--rates", "°/s")
         return main(cfg, models, rates, args.cycles, Path(args.out), args.json)
+    if args.oracle is not None:
+        assert cfg is not None
+        return _oracle(cfg, models, args)
 
     def progress(run: evaluate.Run) -> None:
         row = run.row()
@@ -95,6 +102,33 @@ def _eval(args: argparse.Namespace) -> int:
         f"{len(written) - 2} plots in {args.out}",
         file=sys.stderr,
     )
+    return EXIT_OK
+
+
+def _oracle(cfg: Config, models: Models, args: argparse.Namespace) -> int:
+    """`eval --sim --oracle N`: what learned aims reach on each shape and speed, beside the
+    feedback (`tailctl.evaluation.oracle`)."""
+    from tailctl.evaluation import evaluate, oracle
+
+    if models.why_not(cfg.ppc.mode) is not None:
+        print(f"tailctl: eval: {models.why_not(cfg.ppc.mode)}", file=sys.stderr)
+        return EXIT_FAULT
+    tail = "default" if args.tail is None else f"tail-{args.tail}"
+    tuning = oracle.OracleTuning(runs=args.oracle)
+    for shape in evaluate.NON_STATIC:
+        for speed in _speeds(args.speeds):
+            case = evaluate.Case(shape, speed, args.loops)
+            row = oracle.iterate(cfg, models, case, tuning, tail=tail).row()
+            if args.json:
+                print(json.dumps(row), flush=True)
+            else:
+                print(
+                    f"oracle {shape:<8} {speed:>5g} mm/s [{tail}]  feedback "
+                    f"{row['feedback_nrmse_pct']:5.2f} %  learned aims best "
+                    f"{row['oracle_best_nrmse_pct']:5.2f} %, "
+                    f"last {row['oracle_last_nrmse_pct']:5.2f} % ({args.oracle} runs)",
+                    flush=True,
+                )
     return EXIT_OK
 
 
@@ -250,6 +284,17 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         metavar="N",
         help="--sim: run the feedback rows on N draws of the twin's sensor and camera noise; "
         "the summary gives the worst over all and the mean of each draw's worst (default 1)",
+    )
+    ev.add_argument(
+        "--oracle",
+        type=int,
+        nargs="?",
+        const=14,
+        metavar="RUNS",
+        help="--sim, instead of the suite: each shape and speed re-run RUNS times (default 14) "
+        "with mocap, the aims learned from run to run (iterative learning control): what aims "
+        "within the feedback's bound can reach on this tail, beside the feedback's own figure; "
+        "--tail SEED runs it on that tail",
     )
     ev.set_defaults(func=_eval)
     needs_extra(ev, "sim")  # the report's plots, and the twin for --sim

@@ -28,7 +28,7 @@ from tailctl.config import Config
 from tailctl.evaluation import scoring
 from tailctl.ppc import trajectories
 from tailctl.ppc.chain import net_stream
-from tailctl.ppc.feedback import SOURCES
+from tailctl.ppc.feedback import SOURCES, TipFeedback
 from tailctl.ppc.pipeline import Models, Pipeline, feedback_from_config
 
 if TYPE_CHECKING:
@@ -171,6 +171,7 @@ def closed_loop(
     tail: str = "default",
     chunk: int = CHUNK,
     lost: Callable[[int], bool] | None = None,
+    tip_feedback: TipFeedback | None = None,
 ) -> Run:
     """Run the daemon in lock-step against a fresh twin, a TARGET chunk every tick.
 
@@ -180,13 +181,16 @@ def closed_loop(
     frames, 120 Hz, 10 ms late, as MOCAP datagrams would). ``tail``: the default twin or
     `HELD_OUT`, whose parameters no training set had. ``lost(i)`` true means tick i's chunk
     never arrives (a lossy link): the daemon must follow the plan it has buffered, and
-    leaving RUN is an error either way.
+    leaving RUN is an error either way. ``tip_feedback`` replaces the feedback the config
+    would build (`tailctl.evaluation.oracle` replays its own aims through it).
     """
     from tailctl.control.safety import Command, State
     from tailctl.daemon import Daemon, LockStep
     from tailctl.sim import SimRig
 
     pipeline = _pipeline(models, mode, ik, cfg, feedback)
+    if tip_feedback is not None:
+        pipeline.feedback = tip_feedback
     p = plan(case)
     padded = np.concatenate((p.targets, np.repeat(p.targets[-1:], chunk, axis=0)))
     if pipeline.lookahead >= chunk:

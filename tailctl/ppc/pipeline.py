@@ -266,13 +266,14 @@ def open_pipeline(
     )
 
 
-def feedback_from_config(cfg: Config) -> TipFeedback | None:
-    """``ppc.feedback`` (None when off), aimed with the look-ahead of ``ppc.ahead_ticks``."""
+def feedback_from_config(cfg: Config, kind: type[TipFeedback] = TipFeedback) -> TipFeedback | None:
+    """``ppc.feedback`` (None when off), aimed with the look-ahead of ``ppc.ahead_ticks``;
+    ``kind``: a subclass to build instead (the evaluation's oracle)."""
     ppc = cfg.ppc
     if ppc.feedback == "off":
         return None
     period = 1.0 / cfg.control.rate_hz
-    return TipFeedback(
+    return kind(
         ppc.feedback,
         FeedbackTuning(lag_ticks=ppc.ahead_ticks, max_mm=ppc.feedback_max_mm),
         mocap_timeout_ticks=max(1, round(ppc.mocap_timeout_ms / 1000.0 / period)),
