@@ -110,15 +110,25 @@ def _oracle(cfg: Config, models: Models, args: argparse.Namespace) -> int:
     feedback (`tailctl.evaluation.oracle`)."""
     from tailctl.evaluation import evaluate, oracle
 
-    if models.why_not(cfg.ppc.mode) is not None:
-        print(f"tailctl: eval: {models.why_not(cfg.ppc.mode)}", file=sys.stderr)
+    reason = models.why_not(cfg.ppc.mode)
+    if reason is not None:
+        print(f"tailctl: eval: {reason}", file=sys.stderr)
         return EXIT_FAULT
     tail = "default" if args.tail is None else f"tail-{args.tail}"
     tuning = oracle.OracleTuning(runs=args.oracle)
+
+    def progress(k: int, run: evaluate.Run) -> None:
+        print(
+            f"oracle {run.case.shape} {run.case.speed_mm_s:g} mm/s run {k + 1}/{tuning.runs}: "
+            f"{run.row()['nrmse_pct']:.2f} %",
+            file=sys.stderr,
+            flush=True,
+        )
+
     for shape in evaluate.NON_STATIC:
         for speed in _speeds(args.speeds):
             case = evaluate.Case(shape, speed, args.loops)
-            row = oracle.iterate(cfg, models, case, tuning, tail=tail).row()
+            row = oracle.iterate(cfg, models, case, tuning, tail=tail, progress=progress).row()
             if args.json:
                 print(json.dumps(row), flush=True)
             else:

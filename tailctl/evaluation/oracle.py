@@ -19,6 +19,7 @@ import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -40,10 +41,13 @@ class OracleTuning:
 
 class ReplayedAims(TipFeedback):
     """The feedback, except that the aims of the ticks in `table` are replayed from it
-    (bounded like the feedback's own); every aim sent is kept in `sent`."""
+    (bounded like the feedback's own); every aim sent is kept in `sent`. The model underneath
+    goes on identifying the chain from its own aims: only a run with an empty table uses it."""
 
-    table: dict[int, np.ndarray]
-    sent: dict[int, np.ndarray]
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.table: dict[int, np.ndarray] = {}
+        self.sent: dict[int, np.ndarray] = {}
 
     def aim(self, tick: int, target: np.ndarray) -> np.ndarray:
         own = super().aim(tick, target)
@@ -84,6 +88,8 @@ def learn_aims(
 
 @dataclass
 class OracleResult:
+    """Every run's figure of one case: run 0 is the feedback's, the rest the learned aims'."""
+
     case: Case
     nrmse_pct: list[float] = field(default_factory=list)  # one per run; [0] the feedback's
     tail: str = "default"
@@ -123,7 +129,7 @@ def iterate(
     for k in range(tuning.runs):
         fb = feedback_from_config(auto, ReplayedAims)
         assert isinstance(fb, ReplayedAims)
-        fb.table, fb.sent = table, {}
+        fb.table = table
         run = closed_loop(
             cfg, models, case, cfg.ppc.mode, feedback="mocap", tail=tail, seed=seed, tip_feedback=fb
         )
