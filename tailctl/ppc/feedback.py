@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tailctl.config import PPCConfig
+from tailctl.ppc.laps import LapLearner
 
 #: What the daemon can be told (``ppc.feedback``) and what can be in effect.
 SETTINGS = ("auto", "off", "estimate", "mocap")
@@ -72,12 +73,15 @@ class TipFeedback:
         tuning: FeedbackTuning | None = None,
         mocap_timeout_ticks: int = 5,
         period_s: float = 0.02,
+        laps: LapLearner | None = None,
     ) -> None:
         if setting not in SETTINGS:
             raise ValueError(f"feedback {setting!r}: expected one of {', '.join(SETTINGS)}")
         self.setting = setting
         self.tuning = tuning or FeedbackTuning()
         self.mocap_timeout_ticks = mocap_timeout_ticks
+        #: Learning per lap on a repeating path (`tailctl.ppc.laps`), on top of the model.
+        self.laps = laps
         self._jump_ticks = max(1, round(JUMP_WINDOW_S / period_s))
         self.mocap_accepted = 0
         self.mocap_dropped: dict[str, int] = {"non-finite": 0, "workspace": 0, "jump": 0}
@@ -115,6 +119,8 @@ class TipFeedback:
         """A pause or a gap: the aims no longer continue; what was learned of the tail stays."""
         self._aimed = [-1] * _HISTORY
         self._est_tick = [-1] * _HISTORY
+        if self.laps is not None:
+            self.laps.reset()
 
     def aim(self, tick: int, target: np.ndarray) -> np.ndarray:
         """The corrected target for the aim at ``tick`` (the tick the tip should be there).
@@ -136,15 +142,26 @@ class TipFeedback:
                 k = self.tuning.max_mm / size
                 cy, cz = ty + (cy - ty) * k, tz + (cz - tz) * k
         row = tick % _HISTORY
+        # The model's regressor is its own aim: the lap correction is what it cannot represent.
         self._aims[row] = (cy / _SCALE, cz / _SCALE)
         self._aimed[row] = tick
         self._clipped[row] = False
+        if self.laps is not None:
+            dy, dz = self.laps.correction(tick, (ty, tz))
+            if (dy or dz) and self.source != "off":
+                cy, cz = cy + dy, cz + dz
+                size = math.hypot(cy - ty, cz - tz)
+                if size > self.tuning.max_mm:
+                    k = self.tuning.max_mm / size
+                    cy, cz = ty + (cy - ty) * k, tz + (cz - tz) * k
         return np.array((cy, cz))
 
     def clipped(self, tick: int) -> None:
         """The aim at ``tick`` needed a set-point beyond a pressure limit: the tip could not
         follow it, and the model must not learn that the tail cannot move."""
         self._clipped[tick % _HISTORY] = True
+        if self.laps is not None:
+            self.laps.clipped(tick)
 
     # --------------------------------------------------------------- observing
 
@@ -159,7 +176,10 @@ class TipFeedback:
         self._est[row] = (ey, ez)
         self._est_tick[row] = tick
         if self.source == "estimate":
-            self._learn(tick, ey + self._offset[0], ez + self._offset[1], self.tuning.leak)
+            y, z = ey + self._offset[0], ez + self._offset[1]
+            self._learn(tick, y, z, self.tuning.leak)
+            if self.laps is not None:
+                self.laps.learn(tick, (y, z))
 
     def mocap(self, tick: int, yz: np.ndarray, now: int) -> None:
         """A mocap frame of the tip as it was at ``tick`` (arrival minus latency), arriving
@@ -185,6 +205,8 @@ class TipFeedback:
             self._offset = (oy + h * (y - ey - oy), oz + h * (z - ez - oz))
         if self.setting in ("auto", "mocap"):
             self._learn(tick, y, z, self.tuning.mocap_leak)
+            if self.laps is not None:
+                self.laps.learn(tick, (y, z))
 
     def _learn(self, tick: int, y: float, z: float, leak: float) -> None:
         """One Kalman step of theta on the pair (aim at ``tick``, tip (y, z))."""
@@ -231,6 +253,7 @@ class TipFeedback:
             "gain": [[round(t00, 3), round(t10, 3)], [round(t01, 3), round(t11, 3)]],
             "offset_mm": [round(t20 * _SCALE, 2), round(t21 * _SCALE, 2)],
             "handover_mm": [round(v, 2) for v in self._offset],
+            "laps": None if self.laps is None else self.laps.figures(),
             "mocap_accepted": self.mocap_accepted,
             "mocap_dropped": dict(self.mocap_dropped),
         }

@@ -35,6 +35,7 @@ import numpy as np
 from tailctl.config import N_CHANNELS, Config
 from tailctl.ppc.chain import Chain, FusedChain, SeparateChain, TickOutput, net_stream
 from tailctl.ppc.feedback import FeedbackTuning, TipFeedback
+from tailctl.ppc.laps import LapLearner, LapTuning
 from tailctl.ppc.linear import LinearMap, LinearMapError
 from tailctl.ppc.models import LoadedNet, ModelError, load_net, models_dir
 
@@ -278,6 +279,7 @@ def feedback_from_config(cfg: Config, kind: type[TipFeedback] = TipFeedback) -> 
         FeedbackTuning(lag_ticks=ppc.ahead_ticks, max_mm=ppc.feedback_max_mm),
         mocap_timeout_ticks=max(1, round(ppc.mocap_timeout_ms / 1000.0 / period)),
         period_s=period,
+        laps=LapLearner(LapTuning(max_mm=ppc.feedback_max_mm)) if ppc.lap_learning else None,
     )
 
 

@@ -1,0 +1,185 @@
+"""Learning per lap: when the target repeats, the aims learn from the earlier laps' tip error.
+
+A tail often traces one path again and again (a swing timed to the gait, a shape a lab
+streams in a loop). The online model of the chain (`tailctl.ppc.feedback`) is affine in the
+aim, so what it cannot represent, the corners of a square or a circle's second harmonic at
+speed, comes back on every lap. Iterative learning control over repeated runs
+(`tailctl.evaluation.oracle`) showed that aims exist which halve that error; this is its
+online form. While the stream repeats with a period of L ticks, a correction per phase
+(tick mod L) is added to the feedback's aim, and every observed tick's tip error, smoothed
+over a centred window and taken a few ticks earlier, is added to the correction of its phase:
+the next lap aims better where this one missed. Smoothing and the shift are what keep the
+learning stable on a loop with a residual lag (unfiltered, the oracle did not converge).
+
+The period is found from the targets alone: a lap repeats when the targets L ticks apart
+agree over a stretch of ticks while the path moves. When they stop agreeing (another path, a
+pause, a gap) the corrections are dropped: they belong to one path and one phase.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class LapTuning:
+    """Constants measured on the twin (models/README.md, *Learning per lap*)."""
+
+    min_period_ticks: int = 50  # 1 s at 50 Hz
+    max_period_ticks: int = 1000  # 20 s
+    match_mm: float = 0.5  # targets one period apart agree within this …
+    match_ticks: int = 25  # … over this many ticks in a row, to lock
+    min_travel_mm: float = 5.0  # a hold is not a lap: the locked period must move this far
+    search_every: int = 5  # ticks between searches while unlocked
+    gain: float = 0.6  # share of the smoothed error added to the phase's correction
+    smooth_ticks: int = 13  # centred moving average of the error
+    shift_ticks: int = 2  # the error of tick j corrects the aim of tick j + shift
+    max_mm: float = 35.0  # largest correction of a phase
+
+
+class LapLearner:
+    """Period detection on the aimed targets and the per-phase corrections."""
+
+    def __init__(self, tuning: LapTuning | None = None) -> None:
+        self.tuning = tuning or LapTuning()
+        t = self.tuning
+        self._size = t.max_period_ticks + t.match_ticks + t.smooth_ticks + 8
+        self._targets = np.zeros((self._size, 2))
+        self._target_tick = np.full(self._size, -1, dtype=np.int64)
+        self._errors = np.zeros((self._size, 2))
+        self._error_tick = np.full(self._size, -1, dtype=np.int64)
+        self._clipped = np.zeros(self._size, dtype=bool)
+        self._corr = np.zeros((t.max_period_ticks, 2))
+        self.period = 0  # ticks; 0 = not locked
+        self._learned = -1  # newest tick whose error went into a correction
+        self._misses = 0
+        self.locks = 0
+
+    def reset(self) -> None:
+        """The path no longer continues: nothing learned of it applies."""
+        self._target_tick.fill(-1)
+        self._error_tick.fill(-1)
+        self._unlock()
+
+    def _unlock(self) -> None:
+        self.period = 0
+        self._corr.fill(0.0)
+        self._learned = -1
+        self._misses = 0
+
+    # -------------------------------------------------------------------- aiming
+
+    def correction(self, tick: int, target: tuple[float, float]) -> tuple[float, float]:
+        """Record the target aimed at for ``tick`` and return the correction for that aim."""
+        row = tick % self._size
+        self._targets[row] = target
+        self._target_tick[row] = tick
+        self._clipped[row] = False
+        if self.period:
+            self._check(tick, target)
+        elif tick % self.tuning.search_every == 0:
+            self._search(tick)
+        if not self.period:
+            return (0.0, 0.0)
+        c = self._corr[tick % self.period]
+        return (float(c[0]), float(c[1]))
+
+    def _check(self, tick: int, target: tuple[float, float]) -> None:
+        """Still the same lap? A few ticks off is noise in the stream; more is another path."""
+        before = (tick - self.period) % self._size
+        if self._target_tick[before] != tick - self.period:
+            self._unlock()
+            return
+        a = self._targets[before]
+        if math.hypot(target[0] - a[0], target[1] - a[1]) > self.tuning.match_mm:
+            self._misses += 1
+            if self._misses > self.tuning.match_ticks // 5:
+                self._unlock()
+        else:
+            self._misses = 0
+
+    def _search(self, tick: int) -> None:
+        """The shortest period over which the last `match_ticks` targets repeat, if any: the
+        lags at which the newest target recurs, then those whose whole stretch does."""
+        t = self.tuning
+        lags = np.arange(t.min_period_ticks, t.max_period_ticks + 1)
+        then = tick - lags
+        rows = then % self._size
+        now = self._targets[tick % self._size]
+        near = (self._target_tick[rows] == then) & (
+            np.abs(self._targets[rows] - now).max(axis=1) <= t.match_mm
+        )
+        recent = np.arange(tick - t.match_ticks + 1, tick + 1)
+        if not (self._target_tick[recent % self._size] == recent).all():
+            return
+        stretch = self._targets[recent % self._size]
+        for lag in lags[near]:
+            before = recent - lag
+            if not (self._target_tick[before % self._size] == before).all():
+                continue
+            if np.abs(self._targets[before % self._size] - stretch).max() > t.match_mm:
+                continue
+            lap = self._targets[(tick - np.arange(lag)) % self._size]
+            if np.ptp(lap, axis=0).max() >= t.min_travel_mm:
+                self.period = int(lag)
+                self.locks += 1
+                self._learned = tick - self.period - t.smooth_ticks  # learn the lap just run
+                return
+
+    # ----------------------------------------------------------------- learning
+
+    def clipped(self, tick: int) -> None:
+        """The aim at ``tick`` needed a set-point beyond a pressure limit: its error is not the
+        aim's to correct (no windup against a limit)."""
+        self._clipped[tick % self._size] = True
+
+    def learn(self, tick: int, tip: tuple[float, float]) -> None:
+        """The tip as it was at ``tick``: its error against that tick's target is kept, and
+        every tick whose smoothing window has ended since the last call goes into its phase's
+        correction (at a lock, the whole lap before it: the next lap is already corrected)."""
+        row = tick % self._size
+        if self._target_tick[row] != tick:
+            return
+        target = self._targets[row]
+        self._errors[row] = (target[0] - tip[0], target[1] - tip[1])
+        self._error_tick[row] = tick
+        newest = tick - self.tuning.smooth_ticks // 2
+        if self.period and newest > self._learned:
+            first = max(self._learned + 1, newest - self.period + 1)
+            self._learned = newest
+            self._learn_range(first, newest)
+
+    def _learn_range(self, first: int, last: int) -> None:
+        """Ticks ``first``…``last``: the mean of the errors kept around each (more than half
+        its window), added to the correction of its phase ``shift_ticks`` on."""
+        t = self.tuning
+        half = t.smooth_ticks // 2
+        centres = np.arange(first, last + 1)
+        window = centres[:, None] + np.arange(-half, half + 1)[None, :]
+        rows = window % self._size
+        have = (self._error_tick[rows] == window) & ~self._clipped[centres % self._size][:, None]
+        count = have.sum(axis=1)
+        total = (self._errors[rows] * have[..., None]).sum(axis=1)
+        use = count > half  # too few frames around a tick (a camera drop-out): not learned
+        if not use.any():
+            return
+        mean = total[use] / count[use][:, None]
+        phases = (centres[use] + t.shift_ticks) % self.period
+        corr = self._corr[phases] + t.gain * mean
+        size = np.hypot(corr[:, 0], corr[:, 1])
+        over = size > t.max_mm
+        corr[over] *= (t.max_mm / size[over])[:, None]
+        self._corr[phases] = corr
+
+    def figures(self) -> dict[str, object]:
+        """For `tailctl status`: the period in effect and the size of its corrections."""
+        corr = self._corr[: self.period]
+        rms = float(np.sqrt((corr**2).sum(axis=1).mean())) if self.period else 0.0
+        return {
+            "period_ticks": self.period,
+            "correction_rms_mm": round(rms, 2),
+            "locks": self.locks,
+        }
