@@ -23,8 +23,13 @@ def _lap(period: int = PERIOD, radius: float = 40.0) -> np.ndarray:
 
 
 def _aim(learner: LapLearner, path: np.ndarray, start: int = 0) -> list[tuple[float, float]]:
-    """Every target of ``path`` aimed at, from tick ``start``; the corrections returned."""
-    return [learner.correction(start + i, (float(y), float(z))) for i, (y, z) in enumerate(path)]
+    """Every target of ``path`` aimed at from tick ``start`` and reached (no error); the
+    corrections returned."""
+    out = []
+    for i, (y, z) in enumerate(path):
+        out.append(learner.correction(start + i, (float(y), float(z))))
+        learner.learn(start + i, (float(y), float(z)))
+    return out
 
 
 def test_a_repeating_path_locks_at_its_period_once_a_lap_has_repeated() -> None:
@@ -52,9 +57,11 @@ def test_paths_that_do_not_repeat_never_lock(path: np.ndarray) -> None:
 
 def test_another_path_unlocks_and_drops_the_corrections() -> None:
     learner = LapLearner()
-    _aim(learner, np.tile(_lap(), (3, 1)))
+    path = np.tile(_lap(), (3, 1))
+    _aim(learner, path[: 2 * PERIOD])
     for tick in range(2 * PERIOD, 3 * PERIOD):
-        learner.learn(tick, (0.0, 0.0))
+        learner.correction(tick, tuple(path[tick]))
+        learner.learn(tick, (0.0, 0.0))  # the tip stuck at the centre
     assert learner.period == PERIOD and learner.figures()["correction_rms_mm"] > 1.0
     square = np.repeat(np.array([[30.0, 30.0], [-30.0, 30.0]]), 60, axis=0)
     _aim(learner, square, start=3 * PERIOD)
@@ -86,11 +93,11 @@ def test_at_the_lock_the_lap_before_is_learned_at_once() -> None:
     corrected from its start, not from the third lap on."""
     learner = LapLearner(LapTuning(gain=0.5))
     path = np.tile(_lap(), (2, 1))
-    for tick, (y, z) in enumerate(path[: PERIOD + 30]):
+    for tick, (y, z) in enumerate(path[: PERIOD + 40]):
         learner.correction(tick, (float(y), float(z)))
         learner.learn(tick, (float(y) - 4.0, float(z)))  # the tip 4 mm short in Y throughout
     assert learner.period == PERIOD
-    ahead = learner.correction(PERIOD + 40, tuple(path[40]))
+    ahead = learner.correction(PERIOD + 50, tuple(path[50]))
     assert ahead == pytest.approx((2.0, 0.0))
 
 

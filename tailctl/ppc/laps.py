@@ -32,8 +32,8 @@ class LapTuning:
     max_period_ticks: int = 1000  # 20 s
     match_mm: float = 0.5  # targets one period apart agree within this …
     match_ticks: int = 25  # … over this many ticks in a row, to lock
-    min_travel_mm: float = 5.0  # a hold is not a lap: the locked period must move this far
-    search_every: int = 5  # ticks between searches while unlocked
+    min_travel_mm: float = 5.0  # a hold is not a lap: within a period the path goes this far
+    search_every: int = 10  # ticks between searches while unlocked
     gain: float = 0.6  # share of the smoothed error added to the phase's correction
     smooth_ticks: int = 13  # centred moving average of the error
     shift_ticks: int = 2  # the error of tick j corrects the aim of tick j + shift
@@ -57,6 +57,8 @@ class LapLearner:
         self._learned = -1  # newest tick whose error went into a correction
         self._misses = 0
         self.locks = 0
+        self._newest = -1  # the newest tick aimed at
+        self._searched = -(1 << 62)
 
     def reset(self) -> None:
         """The path no longer continues: nothing learned of it applies."""
@@ -73,15 +75,15 @@ class LapLearner:
     # -------------------------------------------------------------------- aiming
 
     def correction(self, tick: int, target: tuple[float, float]) -> tuple[float, float]:
-        """Record the target aimed at for ``tick`` and return the correction for that aim."""
+        """Record the target aimed at for ``tick`` and return the correction for that aim
+        (the period is searched for in `learn`)."""
         row = tick % self._size
         self._targets[row] = target
         self._target_tick[row] = tick
         self._clipped[row] = False
+        self._newest = max(self._newest, tick)
         if self.period:
             self._check(tick, target)
-        elif tick % self.tuning.search_every == 0:
-            self._search(tick)
         if not self.period:
             return (0.0, 0.0)
         c = self._corr[tick % self.period]
@@ -103,31 +105,32 @@ class LapLearner:
 
     def _search(self, tick: int) -> None:
         """The shortest period over which the last `match_ticks` targets repeat, if any: the
-        lags at which the newest target recurs, then those whose whole stretch does."""
+        lags at which the newest target recurs after the path went `min_travel_mm` away from
+        it (a hold is not a lap), then those over which the whole stretch does."""
         t = self.tuning
+        back = tick - np.arange(t.max_period_ticks + 1)
+        rows = back % self._size
+        known = self._target_tick[rows] == back
+        d = np.abs(self._targets[rows] - self._targets[rows[0]])
+        # Column by column: a reduction over an axis of two is many times slower in numpy.
+        away = np.maximum(d[:, 0], d[:, 1]) * known
+        reach = np.maximum.accumulate(away)  # how far the path went within each lag
         lags = np.arange(t.min_period_ticks, t.max_period_ticks + 1)
-        then = tick - lags
-        rows = then % self._size
-        now = self._targets[tick % self._size]
-        near = (self._target_tick[rows] == then) & (
-            np.abs(self._targets[rows] - now).max(axis=1) <= t.match_mm
-        )
-        recent = np.arange(tick - t.match_ticks + 1, tick + 1)
-        if not (self._target_tick[recent % self._size] == recent).all():
+        near = known[lags] & (away[lags] <= t.match_mm) & (reach[lags] >= t.min_travel_mm)
+        recent = back[: t.match_ticks]
+        if not near.any() or not known[: t.match_ticks].all():
             return
-        stretch = self._targets[recent % self._size]
-        for lag in lags[near]:
-            before = recent - lag
-            if not (self._target_tick[before % self._size] == before).all():
-                continue
-            if np.abs(self._targets[before % self._size] - stretch).max() > t.match_mm:
-                continue
-            lap = self._targets[(tick - np.arange(lag)) % self._size]
-            if np.ptp(lap, axis=0).max() >= t.min_travel_mm:
-                self.period = int(lag)
-                self.locks += 1
-                self._learned = tick - self.period - t.smooth_ticks  # learn the lap just run
-                return
+        stretch = self._targets[rows[: t.match_ticks]]
+        before = recent[None, :] - lags[near][:, None]  # [candidates, match_ticks]
+        rows_before = before % self._size
+        gap = np.abs(self._targets[rows_before] - stretch[None]).reshape(len(before), -1)
+        same = (self._target_tick[rows_before] == before).all(axis=1) & (
+            gap.max(axis=1) <= t.match_mm
+        )
+        if same.any():
+            self.period = int(lags[near][same][0])  # the shortest
+            self.locks += 1
+            self._learned = tick - self.period - t.smooth_ticks  # learn the lap just run
 
     # ----------------------------------------------------------------- learning
 
@@ -146,6 +149,11 @@ class LapLearner:
         target = self._targets[row]
         self._errors[row] = (target[0] - tip[0], target[1] - tip[1])
         self._error_tick[row] = tick
+        if not self.period and self._newest - self._searched >= self.tuning.search_every:
+            # Here, after the valve write, not on the aim's path: a search reads a period of
+            # targets (≈ 0.1 ms on the 2-core VM).
+            self._searched = self._newest
+            self._search(self._newest)
         newest = tick - self.tuning.smooth_ticks // 2
         if self.period and newest > self._learned:
             first = max(self._learned + 1, newest - self.period + 1)
