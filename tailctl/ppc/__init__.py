@@ -11,6 +11,8 @@ in `tailctl.evaluation`, and neither is imported from here. Modules (imported on
 - `lean`       the exporter's graphs folded to RNN → MatMul → Add
 - `chain`      IK → FK → P-comp for one tick, as separate sessions or one fused graph
 - `linear`     the ridge-regression baseline (``models/linear.json``), loaded and applied
+- `feedback`   task-space feedback: the chain identified online from the tip, its inversion
+- `laps`       learning per lap on a repeating path: period detection, per-phase corrections
 - `pipeline`   `Pipeline`: modes, look-ahead, clipping, resets, FK estimate — the daemon's
                `SetpointPipeline`; `open_pipeline(dir, mode, min_kpa, max_kpa)`
 - `trajectories`  target shapes (circle, hexagon, square, quasi-static, random curves)
