@@ -23,6 +23,9 @@ measured pressures (on the quadruped). The estimate cannot see the nets' own mod
 while mocap runs the difference mocap − estimate is tracked, and the estimate is corrected by
 it after mocap drops out: the hand-over keeps what mocap taught instead of jumping.
 
+On a path that repeats, `tailctl.ppc.laps` adds what the affine model cannot represent: a
+correction per phase of the lap, learned from the earlier laps' error (``laps``).
+
 Scalar arithmetic, a few 3-vector products a tick; the daemon's limits still clamp every
 set-point, and the correction itself is bounded (`FeedbackTuning.max_mm`).
 """
@@ -116,7 +119,8 @@ class TipFeedback:
         return "mocap" if fresh else "estimate"
 
     def reset(self) -> None:
-        """A pause or a gap: the aims no longer continue; what was learned of the tail stays."""
+        """A pause or a gap: the aims no longer continue; what was learned of the tail stays,
+        what was learned of the path (the lap corrections) does not."""
         self._aimed = [-1] * _HISTORY
         self._est_tick = [-1] * _HISTORY
         if self.laps is not None:

@@ -64,6 +64,7 @@ class LapLearner:
         """The path no longer continues: nothing learned of it applies."""
         self._target_tick.fill(-1)
         self._error_tick.fill(-1)
+        self._newest, self._searched = -1, -(1 << 62)
         self._unlock()
 
     def _unlock(self) -> None:
