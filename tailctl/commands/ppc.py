@@ -7,6 +7,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import TextIO
 
 from tailctl.cli import (
     EXIT_FAULT,
@@ -75,16 +76,12 @@ def _eval(args: argparse.Namespace) -> int:
 
     def progress(run: evaluate.Run) -> None:
         row = run.row()
-        if args.json:
-            print(json.dumps(row), flush=True)
-        else:
-            print(
-                f"{row['where']:<11} {row['shape']:<10} {row['speed_mm_s']:>5g} mm/s "
-                f"{report._label(row):<16} Y {row['rmse_y_mm']:6.2f}  Z {row['rmse_z_mm']:6.2f}"
-                f"  nRMSE {row['nrmse_pct']:5.2f} %",
-                file=sys.stderr,
-                flush=True,
-            )
+        text = (
+            f"{row['where']:<11} {row['shape']:<10} {row['speed_mm_s']:>5g} mm/s "
+            f"{report._label(row):<16} Y {row['rmse_y_mm']:6.2f}  Z {row['rmse_z_mm']:6.2f}"
+            f"  nRMSE {row['nrmse_pct']:5.2f} %"
+        )
+        _print_row(row, args.json, text, sys.stderr)
 
     try:
         held_out = "held-out" if args.tail is None else f"tail-{args.tail}"
@@ -129,17 +126,22 @@ def _oracle(cfg: Config, models: Models, args: argparse.Namespace) -> int:
         for speed in _speeds(args.speeds):
             case = evaluate.Case(shape, speed, args.loops)
             row = oracle.iterate(cfg, models, case, tuning, tail=tail, progress=progress).row()
-            if args.json:
-                print(json.dumps(row), flush=True)
-            else:
-                print(
-                    f"oracle {shape:<8} {speed:>5g} mm/s [{tail}]  feedback "
-                    f"{row['feedback_nrmse_pct']:5.2f} %  learned aims best "
-                    f"{row['oracle_best_nrmse_pct']:5.2f} %, "
-                    f"last {row['oracle_last_nrmse_pct']:5.2f} % ({args.oracle} runs)",
-                    flush=True,
-                )
+            text = (
+                f"oracle {shape:<8} {speed:>5g} mm/s [{tail}]  feedback "
+                f"{row['feedback_nrmse_pct']:5.2f} %  learned aims best "
+                f"{row['oracle_best_nrmse_pct']:5.2f} %, "
+                f"last {row['oracle_last_nrmse_pct']:5.2f} % ({args.oracle} runs)"
+            )
+            _print_row(row, args.json, text, sys.stdout)
     return EXIT_OK
+
+
+def _print_row(row: dict[str, object], as_json: bool, text: str, file: TextIO) -> None:
+    """A result as one JSON line on stdout (``--json``), else as ``text`` on ``file``."""
+    if as_json:
+        print(json.dumps(row), flush=True)
+    else:
+        print(text, file=file, flush=True)
 
 
 def _demo(args: argparse.Namespace) -> int:
