@@ -123,7 +123,7 @@ def test_the_feedback_adds_the_lap_correction_only_while_it_is_in_effect() -> No
     path = np.tile(_lap(), (3, 1))
     for tick in range(2 * PERIOD):
         fb.aim(tick, path[tick])
-    laps._corr[:] = (30.0, 0.0)  # a correction beyond the bound, as if learned
+    laps._corr = [(30.0, 0.0)] * len(laps._corr)  # a correction beyond the bound, as if learned
     # No mocap yet: the setting `mocap` is not in effect, and the aims are the targets.
     np.testing.assert_array_equal(fb.aim(2 * PERIOD, path[0]), path[0])
     fb.mocap(2 * PERIOD, path[0], now=2 * PERIOD)

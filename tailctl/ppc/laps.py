@@ -46,13 +46,18 @@ class LapLearner:
     def __init__(self, tuning: LapTuning | None = None) -> None:
         self.tuning = tuning or LapTuning()
         t = self.tuning
-        self._size = t.max_period_ticks + t.match_ticks + t.smooth_ticks + 8
-        self._targets = np.zeros((self._size, 2))
-        self._target_tick = np.full(self._size, -1, dtype=np.int64)
-        self._errors = np.zeros((self._size, 2))
-        self._error_tick = np.full(self._size, -1, dtype=np.int64)
-        self._clipped = np.zeros(self._size, dtype=bool)
-        self._corr = np.zeros((t.max_period_ticks, 2))
+        n = self._size = t.max_period_ticks + t.match_ticks + t.smooth_ticks + 8
+        # Rings by tick. What the search reads at once is numpy; what every tick reads and
+        # writes element by element is plain lists (an element of a numpy array costs several
+        # times more to touch).
+        self._targets = np.zeros((n, 2))
+        self._target_tick = np.full(n, -1, dtype=np.int64)
+        self._aimed: list[tuple[float, float]] = [(0.0, 0.0)] * n
+        self._aimed_tick = [-1] * n
+        self._errors: list[tuple[float, float]] = [(0.0, 0.0)] * n
+        self._error_tick = [-1] * n
+        self._clipped = [False] * n
+        self._corr: list[tuple[float, float]] = [(0.0, 0.0)] * t.max_period_ticks
         self.period = 0  # ticks; 0 = not locked
         self._learned = -1  # newest tick whose error went into a correction
         self._misses = 0
@@ -63,13 +68,14 @@ class LapLearner:
     def reset(self) -> None:
         """The path no longer continues: nothing learned of it applies."""
         self._target_tick.fill(-1)
-        self._error_tick.fill(-1)
+        self._aimed_tick = [-1] * self._size
+        self._error_tick = [-1] * self._size
         self._newest, self._searched = -1, -(1 << 62)
         self._unlock()
 
     def _unlock(self) -> None:
         self.period = 0
-        self._corr.fill(0.0)
+        self._corr = [(0.0, 0.0)] * self.tuning.max_period_ticks
         self._learned = -1
         self._misses = 0
 
@@ -81,22 +87,23 @@ class LapLearner:
         row = tick % self._size
         self._targets[row] = target
         self._target_tick[row] = tick
+        self._aimed[row] = target
+        self._aimed_tick[row] = tick
         self._clipped[row] = False
         self._newest = max(self._newest, tick)
         if self.period:
             self._check(tick, target)
         if not self.period:
             return (0.0, 0.0)
-        c = self._corr[tick % self.period]
-        return (float(c[0]), float(c[1]))
+        return self._corr[tick % self.period]
 
     def _check(self, tick: int, target: tuple[float, float]) -> None:
         """Still the same lap? A few ticks off is noise in the stream; more is another path."""
         before = (tick - self.period) % self._size
-        if self._target_tick[before] != tick - self.period:
+        if self._aimed_tick[before] != tick - self.period:
             self._unlock()
             return
-        a = self._targets[before]
+        a = self._aimed[before]
         if math.hypot(target[0] - a[0], target[1] - a[1]) > self.tuning.match_mm:
             self._misses += 1
             if self._misses > self.tuning.match_ticks // 5:
@@ -145,9 +152,9 @@ class LapLearner:
         every tick whose smoothing window has ended since the last call goes into its phase's
         correction (at a lock, the whole lap before it: the next lap is already corrected)."""
         row = tick % self._size
-        if self._target_tick[row] != tick:
+        if self._aimed_tick[row] != tick:
             return
-        target = self._targets[row]
+        target = self._aimed[row]
         self._errors[row] = (target[0] - tip[0], target[1] - tip[1])
         self._error_tick[row] = tick
         if not self.period and self._newest - self._searched >= self.tuning.search_every:
@@ -159,7 +166,33 @@ class LapLearner:
         if self.period and newest > self._learned:
             first = max(self._learned + 1, newest - self.period + 1)
             self._learned = newest
-            self._learn_range(first, newest)
+            if first == newest:
+                self._learn_one(newest)  # every tick: scalar, a numpy call costs more here
+            else:
+                self._learn_range(first, newest)
+
+    def _learn_one(self, centre: int) -> None:
+        """`_learn_range` for one tick, element by element."""
+        t = self.tuning
+        half = t.smooth_ticks // 2
+        size = self._size
+        if self._clipped[centre % size]:
+            return
+        n, sy, sz = 0, 0.0, 0.0
+        for k in range(centre - half, centre + half + 1):
+            r = k % size
+            if self._error_tick[r] == k:
+                ey, ez = self._errors[r]
+                n, sy, sz = n + 1, sy + ey, sz + ez
+        if n <= half:
+            return
+        phase = (centre + t.shift_ticks) % self.period
+        oy, oz = self._corr[phase]
+        cy, cz = oy + t.gain * sy / n, oz + t.gain * sz / n
+        length = math.hypot(cy, cz)
+        if length > t.max_mm:
+            cy, cz = cy * t.max_mm / length, cz * t.max_mm / length
+        self._corr[phase] = (cy, cz)
 
     def _learn_range(self, first: int, last: int) -> None:
         """Ticks ``first``…``last``: the mean of the errors kept around each (more than half
@@ -169,23 +202,25 @@ class LapLearner:
         centres = np.arange(first, last + 1)
         window = centres[:, None] + np.arange(-half, half + 1)[None, :]
         rows = window % self._size
-        have = (self._error_tick[rows] == window) & ~self._clipped[centres % self._size][:, None]
+        error_tick, clipped = np.array(self._error_tick), np.array(self._clipped)
+        have = (error_tick[rows] == window) & ~clipped[centres % self._size][:, None]
         count = have.sum(axis=1)
-        total = (self._errors[rows] * have[..., None]).sum(axis=1)
+        total = (np.array(self._errors)[rows] * have[..., None]).sum(axis=1)
         use = count > half  # too few frames around a tick (a camera drop-out): not learned
         if not use.any():
             return
         mean = total[use] / count[use][:, None]
         phases = (centres[use] + t.shift_ticks) % self.period
-        corr = self._corr[phases] + t.gain * mean
+        corr = np.array(self._corr)[phases] + t.gain * mean
         size = np.hypot(corr[:, 0], corr[:, 1])
         over = size > t.max_mm
         corr[over] *= (t.max_mm / size[over])[:, None]
-        self._corr[phases] = corr
+        for phase, (cy, cz) in zip(phases.tolist(), corr.tolist(), strict=True):
+            self._corr[phase] = (cy, cz)
 
     def figures(self) -> dict[str, object]:
         """For `tailctl status`: the period in effect and the size of its corrections."""
-        corr = self._corr[: self.period]
+        corr = np.array(self._corr[: self.period]).reshape(-1, 2)
         rms = float(np.sqrt((corr**2).sum(axis=1).mean())) if self.period else 0.0
         return {
             "period_ticks": self.period,
