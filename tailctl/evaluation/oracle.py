@@ -16,7 +16,6 @@ what aims within that bound can do on this tail with these nets, it is not a mod
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -25,7 +24,7 @@ import numpy as np
 
 from tailctl.config import Config
 from tailctl.evaluation.evaluate import Case, Run, closed_loop, plan
-from tailctl.ppc.feedback import TipFeedback
+from tailctl.ppc.feedback import TipFeedback, bounded
 from tailctl.ppc.pipeline import Models, feedback_from_config
 
 
@@ -55,12 +54,8 @@ class ReplayedAims(TipFeedback):
         if wanted is None:
             self.sent[tick] = own
             return own
-        t = np.asarray(target, dtype=float)
-        shift = wanted - t
-        size = math.hypot(shift[0], shift[1])
-        if size > self.tuning.max_mm:
-            shift = shift * (self.tuning.max_mm / size)
-        self.sent[tick] = t + shift
+        ty, tz = float(target[0]), float(target[1])
+        self.sent[tick] = np.array(bounded(ty, tz, *map(float, wanted), self.tuning.max_mm))
         return self.sent[tick]
 
 

@@ -67,6 +67,15 @@ class FeedbackTuning:
     workspace_mm: float = 120.0  # mocap frames outside this radius are dropped
 
 
+def bounded(ty: float, tz: float, cy: float, cz: float, max_mm: float) -> tuple[float, float]:
+    """The aim (cy, cz) drawn back along its line to at most ``max_mm`` from the target."""
+    size = math.hypot(cy - ty, cz - tz)
+    if size <= max_mm:
+        return cy, cz
+    k = max_mm / size
+    return ty + (cy - ty) * k, tz + (cz - tz) * k
+
+
 class TipFeedback:
     """The online model of the chain, its inversion, and the choice of measurement."""
 
@@ -141,10 +150,7 @@ class TipFeedback:
             det = a00 * a11 - a01 * a10
             if det > 0.1:  # an inversion that would amplify tenfold is not trusted
                 cy, cz = (a11 * ry - a01 * rz) / det, (a00 * rz - a10 * ry) / det
-            size = math.hypot(cy - ty, cz - tz)
-            if size > self.tuning.max_mm:
-                k = self.tuning.max_mm / size
-                cy, cz = ty + (cy - ty) * k, tz + (cz - tz) * k
+            cy, cz = bounded(ty, tz, cy, cz, self.tuning.max_mm)
         row = tick % _HISTORY
         # The model's regressor is its own aim: the lap correction is what it cannot represent.
         self._aims[row] = (cy / _SCALE, cz / _SCALE)
@@ -153,11 +159,7 @@ class TipFeedback:
         if self.laps is not None:
             dy, dz = self.laps.correction(tick, (ty, tz))
             if (dy or dz) and self.source != "off":
-                cy, cz = cy + dy, cz + dz
-                size = math.hypot(cy - ty, cz - tz)
-                if size > self.tuning.max_mm:
-                    k = self.tuning.max_mm / size
-                    cy, cz = ty + (cy - ty) * k, tz + (cz - tz) * k
+                cy, cz = bounded(ty, tz, cy + dy, cz + dz, self.tuning.max_mm)
         return np.array((cy, cz))
 
     def clipped(self, tick: int) -> None:
