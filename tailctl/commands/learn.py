@@ -19,8 +19,10 @@ from typing import TYPE_CHECKING
 from tailctl.cli import EXIT_FAULT, EXIT_OK, UsageError, config_from_args, needs_extra
 
 if TYPE_CHECKING:  # torch-importing modules: only inside the handlers at run time
+    from tailctl.config import Config
     from tailctl.learn.nets import NetSpec
     from tailctl.learn.train import TrainConfig
+    from tailctl.ppc.pipeline import Models
 
 NET_CHOICES = ("fk", "estimator", "ik", "ikp", "pcomp", "gru", "all")
 
@@ -90,8 +92,20 @@ def _twin_overrides(items: Sequence[str]) -> dict[str, float | tuple[float, ...]
     return out
 
 
+def _paths_models(cfg: Config) -> Models:
+    """The models whose open loop turns the ``paths`` protocol's targets into set-points."""
+    from tailctl.ppc.models import models_dir
+    from tailctl.ppc.pipeline import load_models
+
+    models = load_models(models_dir(cfg.ppc.models_dir))
+    reason = models.why_not("ppc-ahead")
+    if reason is not None:
+        raise UsageError(f"record --protocol paths: {models.directory}: {reason}")
+    return models
+
+
 def _record(args: argparse.Namespace) -> int:
-    from tailctl.learn import acquire, protocol
+    from tailctl.learn import acquire, paths, protocol
 
     cfg = config_from_args(args)
     out = Path(args.out)
@@ -99,11 +113,15 @@ def _record(args: argparse.Namespace) -> int:
     done = set(acquire.completed_sets(out, args.sets))
     if done:
         _say(f"record: {len(done)} of {args.sets} sets already in {out}, resuming")
+    models = _paths_models(cfg) if args.protocol == "paths" else None
     t0 = time.monotonic()
     for index in range(args.sets):
         if index in done:
             continue
-        schedule = protocol.make_schedule(args.protocol, index, args.seed, args.cycles)
+        if models is not None:
+            schedule = paths.paths_schedule(index, args.seed, args.cycles, models, cfg)
+        else:
+            schedule = protocol.make_schedule(args.protocol, index, args.seed, args.cycles)
         started = time.monotonic()
 
         def progress(i: int, n: int, index: int = index) -> None:
@@ -312,7 +330,13 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         parents=[common],
         help="run an acquisition protocol through the daemon and record it",
     )
-    rec.add_argument("--protocol", choices=("paper", "chirp", "steps"), default="paper")
+    rec.add_argument(
+        "--protocol",
+        choices=("paper", "chirp", "steps", "paths"),
+        default="paper",
+        help="paper: the paper's 441 states (default); chirp, steps: other excitations; "
+        "paths: random task-space paths through the open-loop PPC of the configured models",
+    )
     rec.add_argument("--sets", type=int, default=18, help="number of sets (default 18)")
     rec.add_argument("--cycles", type=int, default=60, help="1 s cycles per set (default 60)")
     rec.add_argument("--seed", type=int, default=0)

@@ -8,9 +8,11 @@ condition's range (inflate 101–150 kPa, deflate 50–101 kPa, no-action 101 kP
 cycles; the paper recorded 18 sets. Channels 0–4 are segment 1, 5–9 segment 2.
 
 Variants for labs that want other excitations: ``chirp`` (the bending direction of each
-segment circles with a frequency sweep) and ``steps`` (each channel holds random levels for
-random durations). Every schedule is a pure function of (protocol, set index, seed), so a
-set can be re-made exactly when a recording resumes.
+segment circles with a frequency sweep), ``steps`` (each channel holds random levels for
+random durations) and ``paths`` (random task-space paths through the open-loop PPC, the
+regime the tail is used in: `tailctl.learn.paths`). Every schedule is a pure function of
+(protocol, set index, seed) — and for ``paths`` the models — so a set can be re-made exactly
+when a recording resumes.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ TICK_S = 0.02
 AMBIENT_KPA = 101.0
 INFLATE_KPA = (101.0, 150.0)
 DEFLATE_KPA = (50.0, 101.0)
-PROTOCOLS = ("paper", "chirp", "steps")
+PROTOCOLS = ("paper", "chirp", "steps", "paths")
 
 INFLATE, NO_ACTION, DEFLATE = 1, 0, -1
 
@@ -75,7 +77,8 @@ class Schedule:
         return self.ticks * TICK_S
 
 
-def _rng(seed: int, set_index: int, protocol: str) -> np.random.Generator:
+def set_rng(seed: int, set_index: int, protocol: str) -> np.random.Generator:
+    """The draws of one set of ``protocol``: apart from every other set's and protocol's."""
     tag = PROTOCOLS.index(protocol)
     return np.random.default_rng([seed, set_index, tag])
 
@@ -91,7 +94,7 @@ def condition_pressures(conditions: np.ndarray, rng: np.random.Generator) -> np.
 def paper_schedule(
     set_index: int, seed: int = 0, cycles: int = 60, cycle_s: float = 1.0
 ) -> Schedule:
-    rng = _rng(seed, set_index, "paper")
+    rng = set_rng(seed, set_index, "paper")
     states = tail_states()
     per_cycle = round(cycle_s / TICK_S)
     picks = rng.integers(0, len(states), size=cycles)
@@ -115,7 +118,7 @@ def chirp_schedule(
 ) -> Schedule:
     """Each segment's bending direction turns with a linear frequency sweep f0 → f1; the
     amplitude and the segments' relative phase are drawn per set."""
-    rng = _rng(seed, set_index, "chirp")
+    rng = set_rng(seed, set_index, "chirp")
     n = round(duration_s / TICK_S)
     t = np.arange(n) * TICK_S
     phase = 2 * np.pi * (f0_hz * t + 0.5 * (f1_hz - f0_hz) / duration_s * t**2)
@@ -140,7 +143,7 @@ def steps_schedule(
     hold_s: tuple[float, float] = (0.2, 2.0),
 ) -> Schedule:
     """Every channel on its own: a random level in 50–150 kPa held for a random time."""
-    rng = _rng(seed, set_index, "steps")
+    rng = set_rng(seed, set_index, "steps")
     n = round(duration_s / TICK_S)
     sp = np.empty((n, N_CHANNELS))
     for ch in range(N_CHANNELS):
@@ -162,4 +165,9 @@ def make_schedule(protocol: str, set_index: int, seed: int = 0, cycles: int = 60
         return chirp_schedule(set_index, seed, duration_s=float(cycles))
     if protocol == "steps":
         return steps_schedule(set_index, seed, duration_s=float(cycles))
+    if protocol == "paths":
+        raise ValueError(
+            "protocol 'paths' needs models to turn its paths into set-points: "
+            "tailctl.learn.paths.paths_schedule"
+        )
     raise ValueError(f"unknown protocol {protocol!r} (expected one of {PROTOCOLS})")
