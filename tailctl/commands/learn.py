@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 
 from tailctl.cli import EXIT_FAULT, EXIT_OK, UsageError, config_from_args, needs_extra
 
-if TYPE_CHECKING:  # torch-importing modules: only inside the handlers at run time
+if TYPE_CHECKING:  # imported inside the handlers at run time (torch, onnxruntime)
     from tailctl.config import Config
     from tailctl.learn.nets import NetSpec
     from tailctl.learn.train import TrainConfig
