@@ -8,6 +8,7 @@ import pytest
 from tailctl.config import Config
 from tailctl.learn import paths
 from tailctl.learn import protocol as pr
+from tailctl.ppc.chain import net_stream
 from tailctl.ppc.models import SHIPPED_MODELS
 from tailctl.ppc.pipeline import load_models
 
@@ -43,10 +44,23 @@ def test_the_schedule_is_the_open_loop_ppc_within_the_limits():
     assert s.protocol == "paths" and s.ticks == 600 and s.setpoints.shape == (600, 10)
     assert s.setpoints.min() >= cfg.limits.min_kpa and s.setpoints.max() <= cfg.limits.max_kpa
     assert np.array_equal(s.cycle, np.arange(600) // 50)
-    # The set-points are what the chain makes of the path: they move with it.
-    assert np.ptp(s.setpoints, axis=0).min() > 3.0
-    again = paths.setpoints(paths.random_path(0, 0, 600), models, cfg)
-    assert np.array_equal(s.setpoints, again)
+    assert np.ptp(s.setpoints, axis=0).min() > 3.0  # every channel works
+
+
+def test_the_set_points_make_the_nets_own_tail_follow_the_path_ahead():
+    """Through the shipped FK (the nets' model of the tail) the set-points of tick i reach
+    the target of tick i + ahead_ticks: the open-loop PPC's look-ahead, not a lagging copy."""
+    cfg = Config()
+    models = load_models(SHIPPED_MODELS)
+    targets = paths.random_path(0, 0, 1500)
+    fk = net_stream(models.nets["fk"])
+    sp = paths.setpoints(targets, models, cfg)
+    tip = np.array([fk.step({"x": p.astype(np.float32).reshape(1, 1, -1)})[0].ravel() for p in sp])
+    k = cfg.ppc.ahead_ticks
+    ahead = np.sqrt(((tip[100:-k] - targets[100 + k :]) ** 2).mean(axis=0))
+    now = np.sqrt(((tip[100:] - targets[100:]) ** 2).mean(axis=0))
+    assert np.all(ahead < 2.5) and np.all(targets.std(axis=0) > 10.0)
+    assert np.all(now > 2 * ahead)
 
 
 def test_the_models_free_schedule_maker_points_to_the_paths_one():
