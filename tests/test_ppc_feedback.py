@@ -96,6 +96,58 @@ def test_aims_that_hit_a_pressure_limit_teach_nothing() -> None:
     assert np.allclose(fb.figures()["gain"], np.eye(2))
 
 
+def _stuck_z(tuning: FeedbackTuning) -> tuple[float, float]:
+    """Y sweeps ±90 mm, the Z target is 15 mm but the tail's Z does not move (an axis the
+    aims cannot excite, as a yawing torso leaves Z still): the worst Y error of the last
+    sweep and the smallest Z gain the model took."""
+    fb = TipFeedback("auto", tuning)
+    period, sweeps = 500, 10
+    t = np.arange(period * sweeps + LAG)
+    targets = np.c_[90.0 * np.sin(2 * np.pi * t / period), np.full(len(t), 15.0)]
+    aims: dict[int, np.ndarray] = {}
+    errors, gain_z = [], []
+    for tick in range(period * sweeps):
+        aims[tick + LAG] = fb.aim(tick + LAG, targets[tick + LAG])
+        if tick in aims:
+            y = np.array([0.8 * aims[tick][0], 0.0])
+            fb.observe(tick, y)
+            fb.mocap(tick, y, now=tick)
+            errors.append(abs(y[0] - targets[tick, 0]))
+            gain_z.append(fb.figures()["gain"][1][1])
+    return max(errors[-period:]), min(gain_z)
+
+
+def test_an_axis_the_aims_cannot_move_does_not_switch_the_inversion_off() -> None:
+    tuning = FeedbackTuning(lag_ticks=LAG)
+    worst, gain = _stuck_z(tuning)
+    assert gain >= tuning.gain_range[0]
+    # Unbounded, the Z gain falls towards 0, the inversion is refused (det < 0.1) and the
+    # Y aims fall back to the raw targets: 18 mm at the ends of the sweep.
+    free = dataclasses.replace(tuning, gain_range=(-1e9, 1e9), max_cross=1e9)
+    worst_free, gain_free = _stuck_z(free)
+    assert gain_free < 0.1 and worst_free > 15.0
+    assert worst < 0.5 * worst_free
+
+
+def test_a_hold_keeps_the_gains_in_range_and_the_held_tip_predicted() -> None:
+    """A hold is one aim, which cannot tell a gain from an offset: the model's gains stay in
+    range, and it still predicts the held tip at the aim it makes."""
+    tuning = FeedbackTuning(lag_ticks=LAG)
+    target, tip = np.array([40.0, 20.0]), np.array([12.0, 5.0])  # far short of the target
+    fb = TipFeedback("auto", tuning)
+    gains = []
+    for tick in range(600):
+        aim = fb.aim(tick + LAG, target)
+        if tick >= LAG:
+            fb.mocap(tick, tip, now=tick)
+        gains.append(np.diag(np.array(fb.figures()["gain"])))
+    f = fb.figures()
+    predicted = np.array(f["gain"]) @ aim + np.array(f["offset_mm"])
+    assert np.min(gains) == pytest.approx(tuning.gain_range[0])  # the bound was needed
+    assert np.allclose(predicted, tip, atol=0.5)
+    assert np.linalg.norm(aim - target) <= tuning.max_mm + 1e-9
+
+
 def _steady_error(setting: str, tuning: FeedbackTuning) -> float:
     """Mean tip error over the last of 4 circles on a badly shrunk chain, the true tip fed as
     the estimate and (``auto``) as mocap."""
@@ -282,3 +334,18 @@ def test_eval_can_run_on_the_tail_record_recorded() -> None:
     assert tails == {"default", "tail-7"}
     with pytest.raises(ValueError, match="default, held-out or tail-SEED"):
         evaluate.twin_params("tail-seven")
+
+
+def test_a_hold_before_a_path_costs_nothing_with_mocap_on_the_twin(cfg: Config) -> None:
+    """The quasi-static polygons start with a 2 s hold at the first vertex. Gains moved back
+    without handing their difference to the offset left the model off at the hold's aim and
+    cost the held-out tail's hexagon 0.61 % with mocap (noise draw 1) instead of 0.33 %."""
+    from tailctl.evaluation import evaluate as ev
+    from tailctl.ppc.models import SHIPPED_MODELS
+    from tailctl.ppc.pipeline import load_models
+    from tailctl.ppc.trajectories import QUASI_STATIC_SPEED_MM_S
+
+    models = load_models(SHIPPED_MODELS)
+    case = ev.Case("hexagon-qs", QUASI_STATIC_SPEED_MM_S, 1)
+    run = ev.closed_loop(cfg, models, case, "ppc-ahead", feedback="mocap", tail="held-out", seed=1)
+    assert run.row()["nrmse_pct"] < 0.45

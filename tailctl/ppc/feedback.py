@@ -65,6 +65,13 @@ class FeedbackTuning:
     mocap_leak: float = 3e-4  # the same per mocap frame: the truth needs less of a prior
     handover: float = 0.02  # smoothing of mocap − estimate per observed tick
     workspace_mm: float = 120.0  # mocap frames outside this radius are dropped
+    #: The range of an axis' gain A_yy, A_zz the model may take, and the largest cross gain:
+    #: the chain measured 0.66–1.0 turned by 6–14° (85 and 75 mm/s). Beyond them it is an
+    #: axis the aims do not move, wandering with the offset (a torso yawing leaves Z still):
+    #: a gain of 0.1 there made the inversion refuse (det < 0.1) and the aims jump back to
+    #: the raw targets. So does a hold, whose one aim cannot tell a gain from an offset.
+    gain_range: tuple[float, float] = (0.4, 1.6)
+    max_cross: float = 0.5
 
 
 def bounded(ty: float, tz: float, cy: float, cz: float, max_mm: float) -> tuple[float, float]:
@@ -231,14 +238,21 @@ class TipFeedback:
         ez = z / _SCALE - (f0 * t01 + f1 * t11 + t21)
         # The update, then towards the prior: A ← A + leak (I − A), the offsets towards zero.
         keep = 1.0 - leak
-        self._t = [
-            (t00 + g0 * ey) * keep + leak,
-            (t01 + g0 * ez) * keep,
-            (t10 + g1 * ey) * keep,
-            (t11 + g1 * ez) * keep + leak,
-            (t20 + g2 * ey) * keep,
-            (t21 + g2 * ez) * keep,
-        ]
+        a00 = (t00 + g0 * ey) * keep + leak
+        a01 = (t01 + g0 * ez) * keep
+        a10 = (t10 + g1 * ey) * keep
+        a11 = (t11 + g1 * ez) * keep + leak
+        b0 = (t20 + g2 * ey) * keep
+        b1 = (t21 + g2 * ez) * keep
+        # A gain beyond what a chain can be is moved back, and the offset takes up the
+        # difference at this aim, so the model still predicts this tip as the update had it.
+        lo, hi = self.tuning.gain_range
+        cross = self.tuning.max_cross
+        c00, c01 = min(hi, max(lo, a00)), min(cross, max(-cross, a01))
+        c10, c11 = min(cross, max(-cross, a10)), min(hi, max(lo, a11))
+        b0 += (a00 - c00) * f0 + (a10 - c10) * f1
+        b1 += (a01 - c01) * f0 + (a11 - c11) * f1
+        self._t = [c00, c01, c10, c11, b0, b1]
         q = self.tuning.process
         self._cov = [
             c[0] - g0 * k0 + q,
