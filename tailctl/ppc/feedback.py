@@ -246,13 +246,26 @@ class TipFeedback:
         b1 = (t21 + g2 * ez) * keep
         # A gain beyond what a chain can be is moved back, and the offset takes up the
         # difference at this aim, so the model still predicts this tip as the update had it.
+        # Comparisons, not min/max calls: this runs every tick (`tailctl bench ppc`).
         lo, hi = self.tuning.gain_range
         cross = self.tuning.max_cross
-        c00, c01 = min(hi, max(lo, a00)), min(cross, max(-cross, a01))
-        c10, c11 = min(cross, max(-cross, a10)), min(hi, max(lo, a11))
-        b0 += (a00 - c00) * f0 + (a10 - c10) * f1
-        b1 += (a01 - c01) * f0 + (a11 - c11) * f1
-        self._t = [c00, c01, c10, c11, b0, b1]
+        if not lo <= a00 <= hi:
+            edge = lo if a00 < lo else hi
+            b0 += (a00 - edge) * f0
+            a00 = edge
+        if not lo <= a11 <= hi:
+            edge = lo if a11 < lo else hi
+            b1 += (a11 - edge) * f1
+            a11 = edge
+        if not -cross <= a10 <= cross:
+            edge = -cross if a10 < 0.0 else cross
+            b0 += (a10 - edge) * f1
+            a10 = edge
+        if not -cross <= a01 <= cross:
+            edge = -cross if a01 < 0.0 else cross
+            b1 += (a01 - edge) * f0
+            a01 = edge
+        self._t = [a00, a01, a10, a11, b0, b1]
         q = self.tuning.process
         self._cov = [
             c[0] - g0 * k0 + q,
