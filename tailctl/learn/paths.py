@@ -36,13 +36,13 @@ CURVE_SIZE_MM = (15.0, 48.0)
 def _polygon(rng: np.random.Generator, n: int, start: np.ndarray) -> np.ndarray:
     """Straight lines between random vertices at one speed, slow or fast."""
     speed = rng.uniform(*SLOW_MM_S) if rng.random() < 0.5 else rng.uniform(*FAST_MM_S)
-    here, out = start, []
-    while sum(len(o) for o in out) < n:
+    here, out, total = start, [], 0
+    while total < n:
         r, a = rng.uniform(0.0, REACH_MM), rng.uniform(0.0, 2 * np.pi)
         vertex = np.array([r * np.cos(a), r * np.sin(a)])
         m = max(1, int(np.linalg.norm(vertex - here) / speed / TICK_S))
         out.append(here + (vertex - here) * (np.arange(1, m + 1) / m)[:, None])
-        here = vertex
+        here, total = vertex, total + m
     return np.concatenate(out)[:n]
 
 
