@@ -131,3 +131,52 @@ def test_usage_errors_exit_2() -> None:
     with pytest.raises(SystemExit) as exc:
         main(["valves", "set", "3", "sideways", "--mock"])
     assert exc.value.code == 2
+
+
+# ---------------------------------------------------------------- configuration reference
+
+DOC = Path(__file__).parents[1] / "docs" / "configuration.md"
+
+
+def _key_paths(node: dict, prefix: str = "") -> list[str]:
+    """Every key of a config as plain data, read independently of the reference's walker."""
+    paths: list[str] = []
+    for name, value in node.items():
+        path = f"{prefix}{name}"
+        if prefix:
+            paths.append(path)
+        if isinstance(value, dict):
+            paths += _key_paths(value, f"{path}.")
+        elif isinstance(value, list) and value and isinstance(value[0], dict):
+            paths += _key_paths(value[0], f"{path}[].")
+    return paths
+
+
+def test_configuration_reference_is_current() -> None:
+    from tailctl.commands.config import REGENERATE, reference
+
+    assert DOC.read_text() == reference(), f"docs/configuration.md is stale: run `{REGENERATE}`"
+
+
+def test_configuration_reference_has_every_key_and_its_meaning() -> None:
+    from tailctl.commands.config import missing_meanings, reference, unused_meanings
+
+    text = reference()
+    keys = _key_paths(to_dict(Config()))
+    assert len(keys) > 100
+    assert [k for k in keys if f"\n| `{k}` |" not in text] == []
+    assert missing_meanings() == [], "add each key's one line to MEANINGS in commands/config.py"
+    assert unused_meanings() == [], "a meaning in MEANINGS names a key that is gone"
+
+
+def test_config_reference_writes_the_file(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from tailctl.commands.config import reference
+
+    out = tmp_path / "configuration.md"
+    assert main(["config", "reference", "--out", str(out)]) == 0
+    assert out.read_text() == reference()
+    assert capsys.readouterr().out.startswith(f"{out}: ")
+    assert main(["config", "reference"]) == 0
+    assert capsys.readouterr().out == reference()
