@@ -183,7 +183,7 @@ def _hex_blocks(text: str) -> list[bytes]:
 def test_the_documented_hex_dumps_are_what_the_encoder_sends() -> None:
     from pathlib import Path
 
-    doc = (Path(__file__).parents[1] / "tailctl" / "net" / "PROTOCOL.md").read_text()
+    doc = (Path(__file__).parents[1] / "docs" / "protocol.md").read_text()
     target, command = _hex_blocks(doc)
     stamp = 1_700_000_000_000_000
     signed = p.encode_samples(

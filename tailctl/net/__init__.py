@@ -1,4 +1,4 @@
-"""The network side of the daemon (DESIGN §4; wire format in ``PROTOCOL.md`` beside this file).
+"""The network side of the daemon (DESIGN §4; wire format in docs/protocol.md).
 
 - `tailctl.net.protocol`: pure encode/decode of protocol v1, `ProtocolError` with a reason.
 - `tailctl.net.gate`: the `Gate` every inbound datagram passes (allow-list, HMAC, seq and

@@ -13,8 +13,8 @@ Every datagram is a 20-byte little-endian header, a payload whose size follows f
     20     ...  payload   (see `Kind`)
     end-16 16   tag       HMAC-SHA256(key, header + payload)[:16], only with a key
 
-Kinds 1–5 go to the daemon, 16 comes from it. Kinds 17–19 are v1 extensions (listed in the
-README): a STATUS request (17, empty) answered by a STATUS_REPLY (18, ``count`` bytes of
+Kinds 1–5 go to the daemon, 16 comes from it. Kinds 17–19 are v1 extensions (docs/protocol.md):
+a STATUS request (17, empty) answered by a STATUS_REPLY (18, ``count`` bytes of
 UTF-8 JSON) to the requesting address, and SUBSCRIBE (19, empty) that has the daemon stream
 TELEMETRY to the sender's address for a while. A datagram never exceeds `MAX_DATAGRAM`.
 
