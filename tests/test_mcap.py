@@ -3,13 +3,17 @@ damaged files."""
 
 from __future__ import annotations
 
+import io
 import json
 import shutil
+import struct
 from pathlib import Path
 
 import pytest
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError as ReferenceError
-from mcap.reader import NonSeekingReader, make_reader
+from mcap.reader import NonSeekingReader, SeekingReader, make_reader
+from mcap.records import MessageIndex
 
 from tailctl.telemetry.mcap import ChannelSpec, McapError, McapWriter, read_mcap
 
@@ -42,10 +46,14 @@ def test_reference_reader_opens_a_closed_file_with_its_index(tmp_path: Path) -> 
     _write(path, 3)
     with open(path, "rb") as f:
         reader = make_reader(f, validate_crcs=True)
+        assert isinstance(reader, SeekingReader)  # the indexed path: footer, then summary
         summary = reader.get_summary()
         assert summary is not None
-        assert summary.statistics.message_count == 12
-        assert summary.statistics.channel_message_counts == {1: 9, 2: 3}
+        stats = summary.statistics
+        assert (stats.message_count, stats.schema_count, stats.channel_count) == (12, 2, 2)
+        assert (stats.attachment_count, stats.metadata_count, stats.chunk_count) == (1, 1, 3)
+        assert (stats.message_start_time, stats.message_end_time) == (10**9, 3 * 10**9 + 5 * 10**6)
+        assert stats.channel_message_counts == {1: 9, 2: 3}
         assert len(summary.chunk_indexes) == 3
         assert {c.topic for c in summary.channels.values()} == {"/a", "/b"}
         assert {s.name for s in summary.schemas.values()} == {"A", "B"}
@@ -61,6 +69,47 @@ def test_reference_reader_opens_a_closed_file_with_its_index(tmp_path: Path) -> 
         assert sum(1 for _ in NonSeekingReader(f, validate_crcs=True).iter_messages()) == 12
 
 
+def _record_at(f: io.BufferedReader, offset: int) -> tuple[int, bytes]:
+    f.seek(offset)
+    opcode, length = struct.unpack("<BQ", f.read(9))
+    return opcode, f.read(length)
+
+
+def test_each_chunk_is_followed_by_a_message_index_per_channel(tmp_path: Path) -> None:
+    """What indexed readers (Foxglove's McapIndexedReader) seek by: the chunk index points at
+    one Message Index record per channel right after its chunk, and each entry at a message
+    of that log time inside the chunk's records."""
+    path = tmp_path / "x.mcap"
+    _write(path, 3)
+    with open(path, "rb") as f:
+        chunk_indexes = make_reader(f).get_summary().chunk_indexes
+        for k, ci in enumerate(chunk_indexes):
+            assert ci.message_index_offsets.keys() == {1, 2}
+            assert min(ci.message_index_offsets.values()) == ci.chunk_start_offset + ci.chunk_length
+            opcode, chunk = _record_at(f, ci.chunk_start_offset)
+            assert opcode == 0x06 and ci.chunk_length == 9 + len(chunk)
+            records = chunk[8 + 8 + 8 + 4 + 4 + 8 :]  # times, size, crc, "" compression, length
+            found, size = {}, 0
+            for channel_id, offset in ci.message_index_offsets.items():
+                opcode, body = _record_at(f, offset)
+                assert opcode == 0x07
+                index = MessageIndex.read(
+                    ReadDataStream(io.BytesIO(body))
+                )  # the reference's parser
+                assert index.channel_id == channel_id
+                size += 9 + len(body)
+                for log_time, at in index.records:
+                    assert records[at] == 0x05  # a Message record starts there
+                    cid, _seq, stamp = struct.unpack_from("<HIQ", records, at + 9)
+                    assert (cid, stamp) == (channel_id, log_time)
+                    found.setdefault(cid, []).append(stamp)
+            assert ci.message_index_length == size
+            expected = {}
+            for cid, stamp, _data in _chunk(k):
+                expected.setdefault(cid, []).append(stamp)
+            assert found == expected
+
+
 def test_our_reader_reads_what_we_wrote(tmp_path: Path) -> None:
     path = tmp_path / "x.mcap"
     _write(path, 2)
@@ -72,17 +121,29 @@ def test_our_reader_reads_what_we_wrote(tmp_path: Path) -> None:
     assert [c.topic for c in contents.channels.values()] == ["/a", "/b"]
 
 
-@pytest.mark.parametrize("cut", ["after-chunk", "mid-chunk"])
-def test_a_file_cut_short_reads_back_to_its_last_whole_chunk(tmp_path: Path, cut: str) -> None:
-    """What a SIGKILL or a power cut leaves: no DataEnd, no summary, maybe half a chunk."""
+def cut_file(tmp_path: Path, cut: str) -> Path:
+    """What a SIGKILL or a power cut leaves of three chunks: no DataEnd, no summary, maybe
+    the last chunk's message indexes or the chunk itself half written."""
     path = tmp_path / "x.mcap"
     writer = _write(path, 3, close=False)  # the writer never closes: the process died
     whole = path.read_bytes()
     writer._f.close()
-    crashed = tmp_path / "crashed.mcap"
-    crashed.write_bytes(whole if cut == "after-chunk" else whole[:-40])
+    last_chunk = whole.rindex(b'{"k": 2, "i": 0}')
+    ends = {"after-chunk": len(whole), "mid-index": len(whole) - 20, "mid-chunk": last_chunk}
+    crashed = tmp_path / f"crashed-{cut}.mcap"
+    crashed.write_bytes(whole[: ends[cut]])
+    return crashed
+
+
+#: Whole chunks left by each cut.
+CUTS = {"after-chunk": 3, "mid-index": 3, "mid-chunk": 2}
+
+
+@pytest.mark.parametrize("cut", list(CUTS))
+def test_a_file_cut_short_reads_back_to_its_last_whole_chunk(tmp_path: Path, cut: str) -> None:
+    crashed = cut_file(tmp_path, cut)
     contents = read_mcap(crashed)
-    expected = 3 if cut == "after-chunk" else 2
+    expected = CUTS[cut]
     assert contents.messages == [m for k in range(expected) for m in _chunk(k)]
     assert contents.truncated  # says why it stopped
     # The reference reader, walking the file (it has no summary to seek), yields the same

@@ -3,16 +3,20 @@
 Why our own: the recorder is a runtime feature on the Pi's core install, must fsync each
 chunk from its own thread, and needs no compression (MCAP offers only lz4/zstd, neither in
 the standard library). The format is a magic, then records ``opcode u8 · length u64 ·
-body``; strings are ``u32 length · UTF-8``, maps ``u32 byte length · entries``, all
-little-endian; CRC32 is zlib's.
+body``; strings are ``u32 length · UTF-8``, maps and arrays ``u32 byte length · entries``,
+all little-endian; CRC32 is zlib's.
 
-Writer layout: Header, Schema and Channel records, Metadata and Attachments (each fsynced
-at once), then one uncompressed Chunk per `McapWriter.write_chunk` call (flushed and
-fsynced: a crash loses at most the chunk being built). `close` adds DataEnd, a summary
-(schemas, channels, statistics, chunk / metadata / attachment indexes) and the Footer.
+Writer layout, the one the official writers use: Header, Schema and Channel records,
+Metadata and Attachments (each made durable at once), then per `McapWriter.write_chunk` one
+uncompressed Chunk followed by one Message Index record per channel in it (flushed and
+fsynced together: a crash loses at most the chunk being built). `close` adds DataEnd, the
+summary (schemas, channels, statistics, chunk / attachment / metadata indexes), one Summary
+Offset per group and the Footer: indexed readers (Foxglove's ``McapIndexedReader``, the
+``mcap`` package's ``SeekingReader``) need all of it.
 
 `read_mcap` reads sequentially, so it also reads a file a crash cut short: it returns every
-complete record and says where the data stopped (``truncated``).
+complete record and says where the data stopped (``truncated``). `tailctl.telemetry.
+mcap_repair` rewrites such a file with its summary.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ from __future__ import annotations
 import os
 import struct
 import zlib
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
@@ -28,16 +32,24 @@ from typing import BinaryIO
 MAGIC = b"\x89MCAP0\r\n"
 
 OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE = 0x01, 0x02, 0x03, 0x04, 0x05
-OP_CHUNK = 0x06
-OP_CHUNK_INDEX, OP_ATTACHMENT, OP_ATTACHMENT_INDEX = 0x08, 0x09, 0x0A
-OP_STATISTICS, OP_METADATA, OP_METADATA_INDEX, OP_DATA_END = 0x0B, 0x0C, 0x0D, 0x0F
+OP_CHUNK, OP_MESSAGE_INDEX, OP_CHUNK_INDEX = 0x06, 0x07, 0x08
+OP_ATTACHMENT, OP_ATTACHMENT_INDEX, OP_STATISTICS = 0x09, 0x0A, 0x0B
+OP_METADATA, OP_METADATA_INDEX, OP_SUMMARY_OFFSET, OP_DATA_END = 0x0C, 0x0D, 0x0E, 0x0F
 
 _RECORD = struct.Struct("<BQ")
 _MESSAGE = struct.Struct("<HIQQ")
+_CHUNK_HEAD = struct.Struct("<QQQI")  # start, end, uncompressed size, uncompressed CRC
+
+#: Per channel id: ``(log time ns, offset of the Message record in the chunk's records)``.
+ChunkEntries = Mapping[int, list[tuple[int, int]]]
 
 
 class McapError(ValueError):
     """A file that is not MCAP or holds a damaged record; the message says where."""
+
+
+class McapUnsupported(McapError):
+    """A valid MCAP feature this module does not handle (compressed chunks)."""
 
 
 def _str(text: str) -> bytes:
@@ -48,6 +60,13 @@ def _str(text: str) -> bytes:
 def _map(entries: Mapping[str, str]) -> bytes:
     body = b"".join(_str(k) + _str(v) for k, v in entries.items())
     return struct.pack("<I", len(body)) + body
+
+
+def _counts(entries: Mapping[int, int]) -> bytes:
+    """A ``Map<uint16, uint64>``."""
+    return struct.pack("<I", 10 * len(entries)) + b"".join(
+        struct.pack("<HQ", k, v) for k, v in entries.items()
+    )
 
 
 def record(opcode: int, body: bytes) -> bytes:
@@ -72,107 +91,192 @@ class ChannelSpec:
 
 
 class McapWriter:
-    """Appends chunks of messages to one MCAP file, each made durable before it returns."""
+    """Appends records to one MCAP file; with ``durable`` each call is fsynced before it
+    returns. ``target`` is a new file's path (never overwritten) or an open binary file
+    positioned at its start, which `close` finishes but leaves open."""
 
-    def __init__(self, path: str | Path, channels: Iterable[ChannelSpec], library: str) -> None:
-        self.path = Path(path)
-        self.channels = list(channels)
-        self._f: BinaryIO = open(self.path, "xb")  # noqa: SIM115 (kept open across chunks)
+    def __init__(
+        self,
+        target: str | Path | BinaryIO,
+        channels: Iterable[ChannelSpec],
+        library: str,
+        profile: str = "",
+        durable: bool = True,
+    ) -> None:
+        if isinstance(target, str | Path):
+            self._f: BinaryIO = open(target, "xb")  # noqa: SIM115 (kept open across chunks)
+            self._owned = True
+        else:
+            self._f, self._owned = target, False
+        self.durable = durable
+        self.closed = False
         self._crc = 0
         self._offset = 0
-        self._summary: list[bytes] = []
-        self._chunk_indexes: list[bytes] = []
-        self._counts = {c.id: 0 for c in self.channels}
+        self._schemas: dict[int, bytes] = {}
+        self._channels: dict[int, bytes] = {}
+        self._indexes: dict[int, list[bytes]] = {
+            OP_CHUNK_INDEX: [],
+            OP_ATTACHMENT_INDEX: [],
+            OP_METADATA_INDEX: [],
+        }
+        self.counts: dict[int, int] = {}  # messages per channel id
         self._sequence = 0
         self._start: int | None = None
         self._end = 0
-        self._metadata = 0
-        self._attachments = 0
-        head = [MAGIC, record(OP_HEADER, _str("") + _str(library))]
-        for c in self.channels:
-            schema = struct.pack("<H", c.id) + _str(c.schema_name) + _str(c.schema_encoding)
-            schema += _str(c.schema)  # bytes field: u32 length prefix, like a string
-            channel = struct.pack("<HH", c.id, c.id) + _str(c.topic) + _str(c.encoding) + _map({})
-            for rec in (record(OP_SCHEMA, schema), record(OP_CHANNEL, channel)):
-                head.append(rec)
-                self._summary.append(rec)
-        self._append(b"".join(head))
+        self._write(MAGIC + record(OP_HEADER, _str(profile) + _str(library)))
+        for c in channels:
+            self.schema(c.id, c.schema_name, c.schema_encoding, c.schema.encode())
+            self.channel(c.id, c.id, c.topic, c.encoding)
+        self._commit()
 
-    def _append(self, data: bytes) -> int:
-        """Write, flush and fsync; returns the offset the data starts at."""
+    @property
+    def chunks(self) -> int:
+        return len(self._indexes[OP_CHUNK_INDEX])
+
+    def _write(self, data: bytes) -> int:
+        """Write (not yet durable); returns the offset the data starts at."""
         at = self._offset
         self._f.write(data)
-        self._f.flush()
-        os.fsync(self._f.fileno())
         self._crc = zlib.crc32(data, self._crc)
         self._offset += len(data)
         return at
 
+    def _commit(self) -> None:
+        if self.durable:
+            self._f.flush()
+            os.fsync(self._f.fileno())
+
+    def schema(
+        self, schema_id: int, name: str, encoding: str, data: bytes, in_chunk: bool = False
+    ) -> None:
+        """A Schema record, kept for the summary; ``in_chunk``: it sits in a chunk already
+        written (so it is only summarised). Durable with the next committed record."""
+        body = struct.pack("<H", schema_id) + _str(name) + _str(encoding)
+        rec = record(OP_SCHEMA, body + struct.pack("<I", len(data)) + data)
+        self._schemas[schema_id] = rec
+        if not in_chunk:
+            self._write(rec)
+
+    def channel(
+        self,
+        channel_id: int,
+        schema_id: int,
+        topic: str,
+        encoding: str,
+        metadata: Mapping[str, str] | None = None,
+        in_chunk: bool = False,
+    ) -> None:
+        """A Channel record, kept for the summary (``in_chunk`` as for `schema`)."""
+        body = struct.pack("<HH", channel_id, schema_id) + _str(topic) + _str(encoding)
+        rec = record(OP_CHANNEL, body + _map(metadata or {}))
+        self._channels[channel_id] = rec
+        self.counts.setdefault(channel_id, 0)
+        if not in_chunk:
+            self._write(rec)
+
     def metadata(self, name: str, entries: Mapping[str, str]) -> None:
         rec = record(OP_METADATA, _str(name) + _map(entries))
-        at = self._append(rec)
+        at = self._write(rec)
         index = struct.pack("<QQ", at, len(rec)) + _str(name)
-        self._summary.append(record(OP_METADATA_INDEX, index))
-        self._metadata += 1
+        self._indexes[OP_METADATA_INDEX].append(record(OP_METADATA_INDEX, index))
+        self._commit()
 
-    def attachment(self, name: str, media_type: str, data: bytes, time_ns: int) -> None:
-        body = struct.pack("<QQ", time_ns, time_ns) + _str(name) + _str(media_type)
+    def attachment(
+        self, name: str, media_type: str, data: bytes, time_ns: int, create_ns: int | None = None
+    ) -> None:
+        """An Attachment logged at ``time_ns``, created at ``create_ns`` (default: the same)."""
+        create = time_ns if create_ns is None else create_ns
+        body = struct.pack("<QQ", time_ns, create) + _str(name) + _str(media_type)
         body += struct.pack("<Q", len(data)) + data
         body += struct.pack("<I", zlib.crc32(body))
         rec = record(OP_ATTACHMENT, body)
-        at = self._append(rec)
-        index = struct.pack("<QQQQQ", at, len(rec), time_ns, time_ns, len(data))
-        self._summary.append(record(OP_ATTACHMENT_INDEX, index + _str(name) + _str(media_type)))
-        self._attachments += 1
+        at = self._write(rec)
+        index = struct.pack("<QQQQQ", at, len(rec), time_ns, create, len(data))
+        index += _str(name) + _str(media_type)
+        self._indexes[OP_ATTACHMENT_INDEX].append(record(OP_ATTACHMENT_INDEX, index))
+        self._commit()
 
     def write_chunk(self, messages: Iterable[tuple[int, int, bytes]]) -> int:
         """One chunk of ``(channel id, log time ns, JSON bytes)``; returns messages written."""
         parts: list[bytes] = []
-        start, end = None, 0
+        entries: dict[int, list[tuple[int, int]]] = {}
+        size = 0
         for channel_id, log_time, data in messages:
-            parts.append(message_record(channel_id, self._sequence, log_time, data))
+            rec = message_record(channel_id, self._sequence, log_time, data)
+            entries.setdefault(channel_id, []).append((log_time, size))
+            parts.append(rec)
+            size += len(rec)
             self._sequence += 1
-            self._counts[channel_id] += 1
-            start = log_time if start is None else min(start, log_time)
-            end = max(end, log_time)
-        if start is None:
+        if not parts:
             return 0
-        records = b"".join(parts)
-        body = struct.pack("<QQQI", start, end, len(records), zlib.crc32(records)) + _str("")
-        body += struct.pack("<Q", len(records)) + records
-        rec = record(OP_CHUNK, body)
-        at = self._append(rec)
-        index = struct.pack("<QQQQ", start, end, at, len(rec)) + _map({})
-        index += struct.pack("<Q", 0) + _str("") + struct.pack("<QQ", len(records), len(records))
-        self._chunk_indexes.append(record(OP_CHUNK_INDEX, index))
-        self._start = start if self._start is None else min(self._start, start)
-        self._end = max(self._end, end)
+        self.chunk(b"".join(parts), entries)
         return len(parts)
 
+    def chunk(self, records: bytes, entries: ChunkEntries) -> None:
+        """A Chunk of these encoded records and its Message Index records, durable on
+        return; ``entries`` locate its messages."""
+        times = [t for found in entries.values() for t, _ in found]
+        start, end = (min(times), max(times)) if times else (0, 0)
+        head = _CHUNK_HEAD.pack(start, end, len(records), zlib.crc32(records))
+        chunk = record(OP_CHUNK, head + _str("") + struct.pack("<Q", len(records)) + records)
+        at = self._write(chunk)
+        offsets, indexes, pos = {}, [], at + len(chunk)
+        for channel_id, found in entries.items():
+            flat = [v for entry in found for v in entry]
+            body = struct.pack(f"<HI{len(flat)}Q", channel_id, 8 * len(flat), *flat)
+            offsets[channel_id] = pos
+            indexes.append(record(OP_MESSAGE_INDEX, body))
+            pos += len(indexes[-1])
+            self.counts[channel_id] = self.counts.get(channel_id, 0) + len(found)
+        self._write(b"".join(indexes))
+        index = struct.pack("<QQQQ", start, end, at, len(chunk)) + _counts(offsets)
+        index += struct.pack("<Q", pos - at - len(chunk)) + _str("")
+        index += struct.pack("<QQ", len(records), len(records))
+        self._indexes[OP_CHUNK_INDEX].append(record(OP_CHUNK_INDEX, index))
+        if times:
+            self._start = start if self._start is None else min(self._start, start)
+            self._end = max(self._end, end)
+        self._commit()
+
     def close(self) -> None:
-        """DataEnd, the summary section and the Footer: the file becomes indexed."""
-        if self._f.closed:
+        """DataEnd, the summary section, its offsets and the Footer: the file is indexed."""
+        if self.closed:
             return
-        data_end = record(OP_DATA_END, struct.pack("<I", self._crc))
-        summary_start = self._offset + len(data_end)
-        counts = b"".join(struct.pack("<HQ", k, v) for k, v in self._counts.items())
+        self.closed = True
+        self._write(record(OP_DATA_END, struct.pack("<I", self._crc)))
         stats = struct.pack(
             "<QHIIIIQQ",
-            sum(self._counts.values()),
-            len(self.channels),
-            len(self.channels),
-            self._attachments,
-            self._metadata,
-            len(self._chunk_indexes),
+            sum(self.counts.values()),
+            len(self._schemas),
+            len(self._channels),
+            len(self._indexes[OP_ATTACHMENT_INDEX]),
+            len(self._indexes[OP_METADATA_INDEX]),
+            len(self._indexes[OP_CHUNK_INDEX]),
             self._start or 0,
             self._end,
         )
-        stats += struct.pack("<I", len(counts)) + counts
-        summary = b"".join([*self._summary, record(OP_STATISTICS, stats), *self._chunk_indexes])
-        footer_head = _RECORD.pack(OP_FOOTER, 20) + struct.pack("<QQ", summary_start, 0)
-        crc = zlib.crc32(summary + footer_head)
-        self._append(data_end + summary + footer_head + struct.pack("<I", crc) + MAGIC)
-        self._f.close()
+        groups = {
+            OP_SCHEMA: list(self._schemas.values()),
+            OP_CHANNEL: list(self._channels.values()),
+            OP_STATISTICS: [record(OP_STATISTICS, stats + _counts(self.counts))],
+            **self._indexes,
+        }
+        summary_start = pos = self._offset
+        parts, offsets = [], []
+        for opcode, records in groups.items():
+            if records:
+                data = b"".join(records)
+                parts.append(data)
+                group = struct.pack("<BQQ", opcode, pos, len(data))
+                offsets.append(record(OP_SUMMARY_OFFSET, group))
+                pos += len(data)
+        footer_head = _RECORD.pack(OP_FOOTER, 20) + struct.pack("<QQ", summary_start, pos)
+        tail = b"".join([*parts, *offsets, footer_head])
+        self._write(tail + struct.pack("<I", zlib.crc32(tail)) + MAGIC)
+        self._f.flush()
+        os.fsync(self._f.fileno())
+        if self._owned:
+            self._f.close()
 
 
 # ------------------------------------------------------------------------------ reading
@@ -195,7 +299,9 @@ class McapContents:
         return out
 
 
-class _Cursor:
+class Cursor:
+    """Reads the fields of one record's body; `McapError` (naming ``where``) if it ends early."""
+
     def __init__(self, data: bytes | memoryview, where: str) -> None:
         self.data, self.pos, self.where = memoryview(data), 0, where
 
@@ -214,65 +320,99 @@ class _Cursor:
         (n,) = self.unpack("<I")
         return bytes(self.take(n)).decode()
 
+    def blob(self, prefix: str = "<I") -> bytes:
+        (n,) = self.unpack(prefix)
+        return bytes(self.take(n))
+
     def mapping(self) -> dict[str, str]:
-        (n,) = self.unpack("<I")
-        inner = _Cursor(self.take(n), self.where)
+        inner = Cursor(self.blob(), self.where)
         out = {}
-        while inner.pos < n:
+        while inner.pos < len(inner.data):
             key = inner.string()
             out[key] = inner.string()
         return out
 
 
-def _records(data: memoryview, where: str) -> Iterable[tuple[int, memoryview]]:
-    """(opcode, body) of each complete record; raises McapError at a cut-off one."""
+def records(
+    data: bytes | memoryview, where: str, base: int = 0
+) -> Iterator[tuple[int, int, memoryview]]:
+    """(offset, opcode, body) of each complete record (offsets from ``base``); raises
+    McapError at a cut-off one."""
+    data = memoryview(data)
     pos = 0
     while pos < len(data):
         if pos + _RECORD.size > len(data):
-            raise McapError(f"{where}: cut off at byte {pos}")
+            raise McapError(f"{where}: cut off at byte {base + pos}")
         opcode, length = _RECORD.unpack_from(data, pos)
         start = pos + _RECORD.size
         if start + length > len(data):
-            raise McapError(f"{where}: record at byte {pos} cut off")
-        yield opcode, data[start : start + length]
+            raise McapError(f"{where}: record at byte {base + pos} cut off")
+        yield base + pos, opcode, data[start : start + length]
         pos = start + length
+
+
+def chunk_records(body: memoryview, where: str) -> memoryview:
+    """The records of an uncompressed Chunk, checked against its size and CRC."""
+    c = Cursor(body, where)
+    _start, _end, size, crc = c.unpack(_CHUNK_HEAD.format)
+    compression = c.string()
+    data = c.take(c.unpack("<Q")[0])
+    if compression:
+        raise McapUnsupported(f"{where}: {compression!r} chunks are not supported")
+    if len(data) != size or (crc and zlib.crc32(data) != crc):
+        raise McapError(f"{where}: chunk CRC mismatch (damaged chunk)")
+    return data
+
+
+def parse_schema(body: memoryview, where: str) -> tuple[int, str, str, bytes]:
+    """(id, name, encoding, data)."""
+    c = Cursor(body, where)
+    return c.unpack("<H")[0], c.string(), c.string(), c.blob()
+
+
+def parse_channel(body: memoryview, where: str) -> tuple[int, int, str, str, dict[str, str]]:
+    """(id, schema id, topic, message encoding, metadata)."""
+    c = Cursor(body, where)
+    cid, sid = c.unpack("<HH")
+    return cid, sid, c.string(), c.string(), c.mapping()
+
+
+def parse_metadata(body: memoryview, where: str) -> tuple[str, dict[str, str]]:
+    """(name, entries)."""
+    c = Cursor(body, where)
+    return c.string(), c.mapping()
+
+
+def parse_attachment(body: memoryview, where: str) -> tuple[int, int, str, str, bytes]:
+    """(log time, create time, name, media type, data)."""
+    c = Cursor(body, where)
+    log_time, create_time = c.unpack("<QQ")
+    name, media = c.string(), c.string()
+    return log_time, create_time, name, media, c.blob("<Q")
 
 
 def _read_into(out: McapContents, data: memoryview, where: str, schemas: dict) -> bool:
     """Parse records into ``out``; True when the data section's end (DataEnd) was reached:
     the summary after it repeats what the data section held."""
-    for opcode, body in _records(data, where):
-        c = _Cursor(body, where)
+    for _at, opcode, body in records(data, where):
         if opcode == OP_SCHEMA:
-            (sid,) = c.unpack("<H")
-            name, encoding = c.string(), c.string()
-            schemas[sid] = (name, encoding, c.string())
+            sid, name, encoding, text = parse_schema(body, where)
+            schemas[sid] = (name, encoding, text.decode())
         elif opcode == OP_CHANNEL:
-            cid, sid = c.unpack("<HH")
-            topic, encoding = c.string(), c.string()
+            cid, sid, topic, encoding, _meta = parse_channel(body, where)
             name, schema_encoding, schema = schemas.get(sid, ("", "", ""))
             out.channels[cid] = ChannelSpec(cid, topic, name, schema, encoding, schema_encoding)
         elif opcode == OP_MESSAGE:
-            cid, _seq, log_time, _pub = c.unpack("<HIQQ")
+            cid, _seq, log_time, _pub = _MESSAGE.unpack_from(body)
             out.messages.append((cid, log_time, bytes(body[_MESSAGE.size :])))
         elif opcode == OP_CHUNK:
-            _start, _end, size, crc = c.unpack("<QQQI")
-            compression = c.string()
-            (n,) = c.unpack("<Q")
-            records = c.take(n)
-            if compression:
-                raise McapError(f"{where}: {compression!r} chunks are not supported")
-            if len(records) != size or (crc and zlib.crc32(records) != crc):
-                raise McapError(f"{where}: chunk CRC mismatch (damaged chunk)")
-            _read_into(out, records, where, schemas)
+            _read_into(out, chunk_records(body, where), where, schemas)
         elif opcode == OP_METADATA:
-            name = c.string()
-            out.metadata[name] = c.mapping()
+            name, entries = parse_metadata(body, where)
+            out.metadata[name] = entries
         elif opcode == OP_ATTACHMENT:
-            c.unpack("<QQ")
-            name, _media = c.string(), c.string()
-            (n,) = c.unpack("<Q")
-            out.attachments[name] = bytes(c.take(n))
+            _log, _create, name, _media, blob = parse_attachment(body, where)
+            out.attachments[name] = blob
         elif opcode == OP_DATA_END:
             return True
     return False

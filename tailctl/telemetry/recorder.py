@@ -65,12 +65,17 @@ def _fsync_dir(path: Path) -> None:
 
 
 def write_atomic(path: Path, write: Any) -> None:
-    """Write ``path`` through ``write(fileobj)`` into a temp file, fsync, rename, fsync dir."""
+    """Write ``path`` through ``write(fileobj)`` into a temp file, fsync, rename, fsync dir;
+    a write that fails leaves no temp file behind."""
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        write(f)
-        f.flush()
-        os.fsync(f.fileno())
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     os.replace(tmp, path)
     _fsync_dir(path.parent)
 
