@@ -177,13 +177,18 @@ class SafetyConfig:
 class NetConfig:
     """UDP server (DESIGN §4) and the target buffer it feeds; see `tailctl.net.gate`."""
 
-    bind: str = "0.0.0.0"
+    # Loopback unless configured: on another address the daemon needs key_file, allow or
+    # insecure, or refuses to start (`tailctl.net.server.exposure_problem`).
+    bind: str = "127.0.0.1"
     # 0 = any free port (tests); the bound port is then `NetServer.address`.
     port: int = span(0, 65_535, "port", default=5005)
     # Source addresses or networks ("10.0.0.7", "10.0.0.0/24"); empty = anyone.
     allow: tuple[str, ...] = ()
     # With a key, every datagram needs a valid HMAC tag (the file's bytes, whitespace-stripped).
     key_file: str | None = None
+    # true = unsigned and without an allow-list on a non-loopback bind is meant (anyone on
+    # the network can move the tail); false = the daemon refuses to start so.
+    insecure: bool = False
     # Telemetry subscribers "host:port"; SUBSCRIBE datagrams add more for subscription_s.
     telemetry: tuple[str, ...] = ()
     subscription_s: float = span(1.0, 3_600.0, "s", default=10.0)
@@ -246,6 +251,18 @@ class RecorderConfig:
     chunk_s: float = span(0.05, 60.0, "s", default=1.0)
     # mcap: one recording.mcap (Foxglove, PlotJuggler, mcap tools); npz: format-1 chunk files.
     format: str = choice("mcap", "npz", default="mcap")
+    # Retention (`tailctl.telemetry.retention`), applied at start and at each chunk boundary
+    # to the recordings in dir, oldest first, never the one being written; 0 = no bound.
+    # max_mb: total size of the recordings in dir (MB = 2**20 bytes, as `du -m`).
+    max_mb: float = span(0.0, 1_000_000.0, "MB", default=2048.0)
+    # keep_count: at most this many recordings (the one being written included).
+    keep_count: int = span(0, 1_000_000, "recordings", default=0)
+    # keep_days: recordings last written longer ago than this are deleted.
+    keep_days: float = span(0.0, 3650.0, "days", default=0.0)
+    # min_free_mb: start-up refuses a disk with less free; a running recorder stops there.
+    min_free_mb: float = span(0.0, 1_000_000.0, "MB", default=256.0)
+    # segment_min: a new recording (a folder beside the first) every this many minutes.
+    segment_min: float = span(0.0, 10_080.0, "min", default=60.0)
 
 
 @dataclass(frozen=True)

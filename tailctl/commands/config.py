@@ -115,11 +115,17 @@ MEANINGS: dict[str, str] = {
     "SafetyConfig.supply_kpa": "pressure of the inflate manifold (your regulator)",
     "SafetyConfig.vacuum_kpa": "pressure of the deflate manifold (your pump)",
     # net, mount
-    "NetConfig.bind": "address the UDP server listens on",
+    "NetConfig.bind": (
+        "address the UDP server listens on; beyond loopback it needs `key_file`, `allow` "
+        "or `insecure`"
+    ),
     "NetConfig.port": "its UDP port (0 = any free port)",
     "NetConfig.allow": "source addresses or networks allowed to send (empty = anyone)",
     "NetConfig.key_file": (
         "file with the key every datagram must carry an HMAC tag of (null = none)"
+    ),
+    "NetConfig.insecure": (
+        "true = unsigned with no allow-list beyond loopback is meant; false = refuse to start so"
     ),
     "NetConfig.telemetry": "`host:port` subscribers that always get the telemetry stream",
     "NetConfig.subscription_s": "how long one SUBSCRIBE datagram keeps its sender subscribed",
@@ -158,6 +164,15 @@ MEANINGS: dict[str, str] = {
     "RecorderConfig.dir": "where those recordings go",
     "RecorderConfig.chunk_s": "chunk length: what a crash or a power cut can lose",
     "RecorderConfig.format": "`mcap` (one `recording.mcap`) or `npz` (format-1 chunk files)",
+    "RecorderConfig.max_mb": (
+        "most that the recordings in `dir` take together, oldest deleted first (0 = no cap)"
+    ),
+    "RecorderConfig.keep_count": "most recordings kept in `dir`, the current one counted (0 = any)",
+    "RecorderConfig.keep_days": "recordings last written longer ago are deleted (0 = kept)",
+    "RecorderConfig.min_free_mb": (
+        "start-up refuses a disk with less free space; a running recorder stops there"
+    ),
+    "RecorderConfig.segment_min": "a long recording goes on in a new folder this often (0 = never)",
     "VizConfig.enabled": (
         "Foxglove live view; null = on with `run --sim` and `demo`, off in the service"
     ),

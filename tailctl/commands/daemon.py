@@ -18,31 +18,51 @@ from typing import Any
 import numpy as np
 
 from tailctl.bench.loop import bench_loop
-from tailctl.cli import EXIT_FAULT, EXIT_OK, UsageError, bench_group, config_from_args
+from tailctl.cli import (
+    EXIT_FAULT,
+    EXIT_OK,
+    UsageError,
+    add_plant_option,
+    bench_group,
+    config_from_args,
+)
 from tailctl.config import N_CHANNELS, Config
 from tailctl.daemon import Runtime, recording_header
 from tailctl.hal.rig import open_hardware
 from tailctl.net.protocol import TelemetryFlag
 from tailctl.ppc.pipeline import pipeline_or_reason
 from tailctl.telemetry import logs
-from tailctl.telemetry.recorder import Recorder
+from tailctl.telemetry.recorder import Recorder, is_recording
+from tailctl.telemetry.retention import DiskGuard, Policy
 
 # ------------------------------------------------------------------------------ run
 
 
 def _recorder(cfg: Config, record: str | None) -> Recorder | None:
-    if record is None and not cfg.recorder.enabled:
+    """The run's recorder, after retention and the free-space margin (ConfigError: one line).
+
+    ``--record DIR`` is the person's own folder: its free space is watched, nothing is deleted
+    and it is not split; ``recorder.enabled`` records into ``recorder.dir`` under retention.
+    """
+    rec = cfg.recorder
+    if record is None and not rec.enabled:
         return None
     if record is not None:
         path = Path(record)
+        disk = DiskGuard(path, Policy.from_config(rec), is_recording, retain=False)
     else:
-        path = cfg.resolve(cfg.recorder.dir) / time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+        root = cfg.resolve(rec.dir)
+        path = root / time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+        disk = DiskGuard(root, Policy.from_config(rec), is_recording)
+    disk.check_start()
     return Recorder(
         path,
         recording_header(cfg),
-        chunk_s=cfg.recorder.chunk_s,
+        chunk_s=rec.chunk_s,
         rate_hz=cfg.control.rate_hz,
-        format=cfg.recorder.format,
+        format=rec.format,
+        disk=disk,
+        segment_s=0.0 if record is not None else rec.segment_min * 60.0,
     )
 
 
@@ -53,8 +73,9 @@ def _run(args: argparse.Namespace) -> int:
     try:
         if args.sim:
             from tailctl.sim import SimRig, WallClockRunner
+            from tailctl.sim.plant import nominal
 
-            rig = SimRig(cfg)
+            rig = SimRig(cfg, params=nominal(args.plant))
             cfg, hardware = rig.cfg, rig.hardware
         else:
             hardware = open_hardware(cfg)
@@ -92,11 +113,11 @@ def _run(args: argparse.Namespace) -> int:
 
 def _client(args: argparse.Namespace) -> Any:
     from tailctl.net.client import TailClient
-    from tailctl.net.keyfile import load_key
+    from tailctl.net.keyfile import key_for
 
     cfg = config_from_args(args)
     port = args.port if args.port is not None else cfg.net.port
-    return TailClient(args.host, port, key=load_key(cfg), timeout=args.timeout)
+    return TailClient(args.host, port, key=key_for(cfg, args.key), timeout=args.timeout)
 
 
 def _status(args: argparse.Namespace) -> int:
@@ -128,10 +149,27 @@ def _status(args: argparse.Namespace) -> int:
     print(f"refused    {status.get('refused')}")
     print(f"switches   {status.get('valve_switches')}")
     if "recorder" in status:
-        print(f"recorder   {status['recorder']}")
+        print(f"recorder   {recorder_line(status['recorder'])}")
     if "viz" in status:
         print(f"live view  {status['viz']}")
     return EXIT_OK
+
+
+def recorder_line(rec: dict[str, Any]) -> str:
+    """The recorder's state and its disk in one line of `tailctl status`."""
+    state = rec.get("state", "?")
+    if state == "stopped":
+        line = f"STOPPED ({rec.get('error')}) at {rec.get('path')}"
+    else:
+        line = f"{state} {rec.get('path')}, {rec.get('chunks')} chunks"
+    if "free_mb" in rec:
+        cap = rec.get("max_mb")
+        used = f"{rec.get('used_mb')} of {cap} MB" if cap else f"{rec.get('used_mb')} MB"
+        line += (
+            f"; {rec.get('free_mb')} MB free on {rec.get('dir')}, recordings {used}"
+            f", {rec.get('deleted')} deleted"
+        )
+    return line
 
 
 def _fmt(values: np.ndarray) -> str:
@@ -218,6 +256,7 @@ def _bench_loop(args: argparse.Namespace) -> int:
 def register(sub: Any, common: argparse.ArgumentParser) -> None:
     p = sub.add_parser("run", parents=[common], help="run the control daemon")
     p.add_argument("--sim", action="store_true", help="mock buses with the digital twin")
+    add_plant_option(p)
     p.add_argument("--record", metavar="DIR", help="record every tick into DIR (new)")
     p.set_defaults(func=_run)
 
@@ -225,6 +264,7 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         parser.add_argument("--host", default="127.0.0.1", help="daemon address")
         parser.add_argument("--port", type=int, help="daemon UDP port (default: net.port)")
         parser.add_argument("--timeout", type=float, default=1.0, metavar="S")
+        parser.add_argument("--key", metavar="FILE", help="key file (default: net.key_file)")
 
     p = sub.add_parser("status", parents=[common], help="the running daemon's counters")
     client_options(p)

@@ -15,17 +15,27 @@ from tailctl.deploy.install import RunCommand, WriteFile, plan
 
 
 def _write(action: WriteFile, group: str) -> None:
+    """Whole or not at all: a temp file renamed (a secret: linked, so never over a file)."""
     action.path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{action.path.name}.", dir=action.path.parent)
-    with os.fdopen(fd, "w") as fh:
-        fh.write(action.content)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.chmod(tmp, action.mode)
-    if action.mode & 0o040:
-        # Readable by the service's group only (the config may name a key file).
-        shutil.chown(tmp, group=group)
-    os.replace(tmp, action.path)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(action.content)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.chmod(tmp, action.mode)
+        if action.owner is not None:
+            shutil.chown(tmp, user=action.owner, group=action.owner)
+        elif action.mode & 0o040:
+            # Readable by the service's group only (the config names the key file).
+            shutil.chown(tmp, group=group)
+        if action.secret:
+            os.link(tmp, action.path)  # FileExistsError rather than replace a key
+        else:
+            os.replace(tmp, action.path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
 
 
 def _install(args: argparse.Namespace) -> int:
@@ -41,7 +51,11 @@ def _install(args: argparse.Namespace) -> int:
         if args.dry_run:
             continue
         if isinstance(action, WriteFile):
-            _write(action, args.user)
+            try:
+                _write(action, args.user)
+            except OSError as exc:
+                print(f"tailctl: cannot write {action.path}: {exc.strerror}", file=sys.stderr)
+                return EXIT_FAULT
         else:
             proc = subprocess.run(action.argv, capture_output=True, text=True, check=False)
             if proc.returncode != 0:
@@ -60,10 +74,11 @@ def _install(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     p = sub.add_parser(
         "install-service",
-        help="install the systemd unit, the service user and the config skeleton",
+        help="install the systemd unit, the service user, a key and a signed config",
         description="Writes the tailctl.service unit (with this installation's tailctl), a "
-        "system user in the groups i2c/spi/gpio and /etc/tailctl/tailctl.yaml (never "
-        "overwritten). Running it again changes nothing that is already right.",
+        "system user in the groups i2c/spi/gpio, a key file /etc/tailctl/tailctl.key (mode "
+        "600, owned by the user) and /etc/tailctl/tailctl.yaml with signing on (neither is "
+        "ever overwritten). Running it again changes nothing that is already right.",
     )
     p.add_argument("--dry-run", action="store_true", help="print what would be done, do nothing")
     p.add_argument("--enable", action="store_true", help="also `systemctl enable` the service")

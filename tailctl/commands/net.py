@@ -10,6 +10,10 @@ them in HOLD after its stale timeout).
 
 ``command`` sends one COMMAND and then asks for the daemon's status to show the state it is
 in, so a lost datagram is noticed (exit 1 when the daemon does not answer).
+
+Every client verb signs with ``--key FILE`` when given, else with the config's
+``net.key_file``. ``keygen FILE`` writes a new key file (mode 0600, never over an existing
+one) in the format all of them read (`tailctl.net.keyfile`).
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ import numpy as np
 from tailctl.cli import EXIT_FAULT, EXIT_OK, UsageError, config_from_args
 from tailctl.config import N_CHANNELS, Config
 from tailctl.net.client import TailClient
-from tailctl.net.keyfile import load_key
+from tailctl.net.keyfile import KeyFileError, key_for, write_key
 from tailctl.net.pacing import hold_for, paced
 from tailctl.net.protocol import Command, Kind, max_count
 from tailctl.ppc import trajectories as tr
@@ -36,7 +40,20 @@ SHAPES = ("circle", "hexagon", "square")
 def _client(args: argparse.Namespace, cfg: Config) -> TailClient:
     port = args.port if args.port is not None else cfg.net.port
     timeout = getattr(args, "timeout", 1.0)
-    return TailClient(args.host, port, key=load_key(cfg), timeout=timeout)
+    return TailClient(args.host, port, key=key_for(cfg, args.key), timeout=timeout)
+
+
+def _keygen(args: argparse.Namespace) -> int:
+    try:
+        path = write_key(args.file)
+    except KeyFileError as exc:
+        print(f"tailctl: {exc}", file=sys.stderr)
+        return EXIT_FAULT
+    print(
+        f"wrote a new key to {path} (mode 600): set net.key_file to it in the daemon's "
+        "config and give the senders a copy (tailctl send --key FILE)"
+    )
+    return EXIT_OK
 
 
 def _resume_first(args: argparse.Namespace, client: TailClient) -> None:
@@ -200,6 +217,7 @@ def _state(status: dict[str, Any]) -> str:
 def _client_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default="127.0.0.1", help="daemon address (default 127.0.0.1)")
     parser.add_argument("--port", type=int, help="daemon UDP port (default: net.port)")
+    parser.add_argument("--key", metavar="FILE", help="sign with this key file (net.key_file)")
 
 
 def register(sub: Any, common: argparse.ArgumentParser) -> None:
@@ -262,6 +280,15 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
             )
         resume_option(p)
         _client_options(p)
+
+    p = sub.add_parser(
+        "keygen",
+        help="write a new HMAC key file (mode 600) for net.key_file and tailctl send --key",
+        description="Writes 32 random bytes as 64 hex digits and a newline to FILE, mode 600; "
+        "an existing FILE is never overwritten (senders holding its key would be locked out).",
+    )
+    p.add_argument("file", metavar="FILE", help="the new key file")
+    p.set_defaults(func=_keygen)
 
     p = sub.add_parser("command", parents=[common], help="send a COMMAND to the daemon")
     p.add_argument("command", choices=[c.name.lower() for c in Command])

@@ -25,6 +25,7 @@ from tailctl.telemetry.channels import Clock
 from tailctl.telemetry.foxglove import FoxgloveServer
 from tailctl.telemetry.publisher import TelemetryPublisher, age_ms, telemetry_flags
 from tailctl.telemetry.recorder import Recorder
+from tailctl.telemetry.retention import MB
 from tailctl.telemetry.sdnotify import Notifier
 
 log = structlog.get_logger("tailctl.daemon")
@@ -214,12 +215,14 @@ class Runtime:
         elif self.viz_error:
             out["viz"] = {"error": self.viz_error}
         if self.recorder is not None:
-            out["recorder"] = {
-                "path": str(self.recorder.path),
-                "chunks": self.recorder.chunks_written,
-                "error": None if self.recorder.error is None else str(self.recorder.error),
-            }
+            out["recorder"] = recorder_status(self.recorder)
         return out
+
+    def view_status(self) -> dict[str, Any]:
+        """The live view's ``/tail/daemon`` message: the state and the recorder's disk."""
+        sup = self.daemon.supervisor
+        recorder = None if self.recorder is None else recorder_status(self.recorder)
+        return {"state": sup.state.name, "reason": sup.reason, "recorder": recorder}
 
     def _feedback_status(self) -> dict[str, Any]:
         """The configured setting, what is in effect, and the identified model of the chain."""
@@ -306,6 +309,7 @@ class Runtime:
             client_buffer_kb=viz.client_buffer_kb,
             update_hz=viz.update_hz,
             metadata={"rate_hz": f"{self.cfg.control.rate_hz:g}"},
+            status=self.view_status,
         )
         try:
             await server.start()
@@ -314,6 +318,26 @@ class Runtime:
             log.warning("viz.unavailable", reason=self.viz_error)
             return
         self.viz = server
+
+
+def recorder_status(recorder: Recorder) -> dict[str, Any]:
+    """The recorder's state and its disk, from what the writer thread last measured (no I/O
+    here: this runs on the asyncio thread for STATUS and on the live view's flush)."""
+    out: dict[str, Any] = {
+        "state": recorder.state,
+        "path": str(recorder.path),
+        "chunks": recorder.chunks_written,
+        "error": None if recorder.error is None else str(recorder.error),
+    }
+    disk = recorder.disk
+    if disk is not None:
+        free = disk.free_bytes
+        out["dir"] = str(disk.root)
+        out["free_mb"] = None if free is None else round(free / MB, 1)
+        out["used_mb"] = round(disk.used_bytes / MB, 1)
+        out["max_mb"] = round(disk.policy.max_bytes / MB, 1) if disk.retain else None
+        out["deleted"] = disk.deleted
+    return out
 
 
 def recording_header(cfg: Config) -> dict[str, Any]:

@@ -1,6 +1,6 @@
 """TailClient: the sending side of the protocol, for tools, tests and a quadruped in Python.
 
-    with TailClient("127.0.0.1", 5005, key=load_key(cfg)) as tail:
+    with TailClient("10.0.0.2", 5005, key_file="tailctl.key") as tail:  # the daemon's key
         tail.command(Command.RESUME)
         tail.pressure([120.0] * 10)          # one row of set-points, applies now
         tail.targets(circle()[:25])          # a chunk: row i applies at now + i·20 ms
@@ -11,7 +11,8 @@
 Synchronous and unconnected (replies and telemetry come from whichever daemon port sends
 them). Each datagram gets the next seq (starting at 1, wrapping at 2³²) and a stamp from
 CLOCK_REALTIME in µs, and is signed when a key is given; received datagrams are verified
-with the same key and dropped (counted in ``rejected``) when they fail.
+with the same key and dropped (counted in ``rejected``) when they fail. ``key_file`` reads the
+key as the daemon reads ``net.key_file`` (`tailctl.net.keyfile.read_key`); ``key`` is its bytes.
 """
 
 from __future__ import annotations
@@ -19,10 +20,12 @@ from __future__ import annotations
 import socket
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from tailctl.net.keyfile import read_key
 from tailctl.net.protocol import (
     SEQ_MOD,
     Command,
@@ -46,9 +49,13 @@ class TailClient:
         port: int = 5005,
         key: bytes | None = None,
         timeout: float = 1.0,
+        *,
+        key_file: str | Path | None = None,
     ) -> None:
+        if key is not None and key_file is not None:
+            raise ValueError("give the key or its file, not both")
         self.destination = (host, port)
-        self.key = key
+        self.key = read_key(key_file) if key_file is not None else key
         self.timeout = timeout
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         self.sock = socket.socket(family, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)

@@ -18,6 +18,10 @@ Usage (inside the daemon's asyncio loop)::
   renew; at most ``net.max_subscribers``) and is answered with a STATUS_REPLY
   ``{"request_seq": n, "subscribed_s": s}`` (or ``"error"`` when full).
 
+Secure by default: a server on an address other than loopback must be guarded (a key, an
+allow-list) or declared open with ``net.insecure: true``; otherwise the constructor raises
+`ConfigError` naming ``net.key_file`` (`exposure_problem`), before anything listens.
+
 Nothing here blocks or raises into asyncio: replies go out with the transport's non-blocking
 ``sendto``; a reply that cannot be sent is counted. `subscribers` returns an immutable
 snapshot, so the tick thread may call it while the asyncio thread updates it.
@@ -26,14 +30,16 @@ snapshot, so the tick thread may call it while the asyncio thread updates it.
 from __future__ import annotations
 
 import asyncio
+import ipaddress
 import itertools
+import stat
 import time
 from collections.abc import Callable
 from typing import Any
 
 import structlog
 
-from tailctl.config import Config
+from tailctl.config import Config, ConfigError, NetConfig
 from tailctl.net.gate import Address, Gate
 from tailctl.net.keyfile import load_key
 from tailctl.net.protocol import Kind, Message, ProtocolError, encode_status_reply
@@ -42,6 +48,27 @@ log = structlog.get_logger("tailctl.net")
 
 OnMessage = Callable[[Message, Address, float], None]
 StatusSource = Callable[[], dict[str, Any]]
+
+
+def is_loopback(host: str) -> bool:
+    """Only this machine can reach ``host`` (``localhost``, 127.0.0.0/8, ``::1``)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a host name: whatever it resolves to may be reachable
+
+
+def exposure_problem(net: NetConfig, key: bytes | None) -> str | None:
+    """Why the server must not start as configured: reachable from other hosts with nothing
+    guarding it and no ``net.insecure: true`` to say that is meant. None = fine."""
+    if key is not None or net.allow or net.insecure or is_loopback(net.bind):
+        return None
+    return (
+        f"net.bind {net.bind} is reachable from other hosts and unsigned with no net.allow: set "
+        "net.key_file (a key from `tailctl keygen`), or net.allow, or net.insecure: true"
+    )
 
 
 class NetServer:
@@ -54,6 +81,9 @@ class NetServer:
     ) -> None:
         self.cfg = cfg
         self.key = load_key(cfg)
+        problem = exposure_problem(cfg.net, self.key)
+        if problem is not None:
+            raise ConfigError("net.key_file", problem)
         self.gate = Gate(cfg.net, cfg.limits, self.key)
         self._on_message = on_message
         self._status = status
@@ -86,6 +116,14 @@ class NetServer:
                 message="no net.allow list and no net.key_file: any host that can reach "
                 f"port {self.address[1]} can move the tail",
             )
+        if net.key_file is not None:
+            path = self.cfg.resolve(net.key_file)
+            mode = stat.S_IMODE(path.stat().st_mode)
+            if mode & 0o077:
+                log.warning(
+                    "net.key_readable",
+                    message=f"{path} (mode {mode:o}) is readable by other users: chmod 600 it",
+                )
 
     @property
     def address(self) -> Address:

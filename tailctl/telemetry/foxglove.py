@@ -15,6 +15,10 @@ What is spoken: the HTTP upgrade (``Sec-WebSocket-Protocol: foxglove.websocket.v
 encoding, JSON Schema), client ``subscribe`` / ``unsubscribe``, Message Data (opcode 1,
 ``u32`` subscription id, ``u64`` ns timestamp, JSON payload), ping/pong and close. Anything
 else a client sends gets a ``status`` message and is counted in ``rejected``.
+
+Given a ``status`` source, one more channel, ``/tail/daemon`` (live view only, not recorded),
+carries what the daemon says of itself (its state, the recorder's state and the free space of
+the recording disk) at most once every ``STATUS_PERIOD_S``, sent with a flush.
 """
 
 from __future__ import annotations
@@ -28,12 +32,13 @@ import math
 import struct
 import time
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import structlog
 
 from tailctl.telemetry import channels
+from tailctl.telemetry.mcap import ChannelSpec
 
 log = structlog.get_logger("tailctl.viz")
 
@@ -44,6 +49,31 @@ HANDSHAKE_TIMEOUT_S = 5.0
 OP_TEXT, OP_BINARY, OP_CLOSE, OP_PING, OP_PONG = 0x1, 0x2, 0x8, 0x9, 0xA
 MESSAGE_DATA = 0x01
 STATUS_WARNING, STATUS_ERROR = 1, 2
+DAEMON_TOPIC = "/tail/daemon"
+STATUS_PERIOD_S = 1.0
+_TEXT, _NUM = {"type": ["string", "null"]}, {"type": ["number", "null"]}
+DAEMON_SCHEMA = {
+    "type": "object",
+    "properties": {
+        "state": {"type": "string"},
+        "reason": {"type": "string"},
+        "recorder": {
+            "type": ["object", "null"],
+            "description": "null: not recording",
+            "properties": {
+                "state": {"type": "string", "description": "recording, stopped or closed"},
+                "path": _TEXT,
+                "error": _TEXT,
+                "chunks": {"type": "integer"},
+                "dir": _TEXT,
+                "free_mb": {**_NUM, "description": "free space of the recording disk, MB"},
+                "used_mb": {**_NUM, "description": "what recordings in dir take, MB"},
+                "max_mb": {**_NUM, "description": "recorder.max_mb (null: not retained)"},
+                "deleted": {"type": "integer", "description": "recordings retention deleted"},
+            },
+        },
+    },
+}
 
 
 class ProtocolError(Exception):
@@ -126,7 +156,9 @@ class FoxgloveServer:
         client_buffer_kb: int = 1024,
         update_hz: float = 5.0,
         metadata: Mapping[str, str] | None = None,
+        status: Callable[[], Mapping[str, Any]] | None = None,
     ) -> None:
+        """``status``: the ``/tail/daemon`` message's source (cheap: no I/O), or None."""
         self.bind, self.port, self.clock = bind, port, clock
         self.max_clients = max_clients
         self.buffer_bytes = client_buffer_kb * 1024
@@ -135,6 +167,13 @@ class FoxgloveServer:
         self.metadata = dict(metadata or {})
         self.specs = channels.channel_specs()
         self.topics = dict(zip((s.id for s in self.specs), channels.TOPICS, strict=True))
+        self._status = status
+        self._status_at = -math.inf
+        self.daemon_id: int | None = None
+        if status is not None:
+            self.daemon_id = len(self.specs) + 1
+            schema = json.dumps(DAEMON_SCHEMA, sort_keys=True)
+            self.specs.append(ChannelSpec(self.daemon_id, DAEMON_TOPIC, "tailctl.Daemon", schema))
         self.clients: set[_Client] = set()
         self._rows: deque[Mapping[str, Any]] = deque(maxlen=256)
         self._mocap: deque[Mapping[str, Any]] = deque(maxlen=256)
@@ -207,6 +246,8 @@ class FoxgloveServer:
         jobs: dict[int, Job] = {}
         for client, batch in batches.items():
             for sub_id, channel_id in client.subscriptions.items():
+                if channel_id == self.daemon_id:
+                    continue  # not a row's: `_daemon_status`
                 job = jobs.setdefault(channel_id, (self.topics[channel_id], []))
                 job[1].append((batch, struct.pack("<BI", MESSAGE_DATA, sub_id)))
         tick_jobs = [j for j in jobs.values() if j[0].ticked]
@@ -222,9 +263,28 @@ class FoxgloveServer:
                     body = stamp + channels.encode(topic, row, text)
                     for batch, head in targets:
                         batch.append(frame(OP_BINARY, head + body))
+        self._daemon_status(batches)
         for client, frames in batches.items():
             if frames and client.send_frames(frames):
                 self.sent += len(frames)
+
+    def _daemon_status(self, batches: dict[_Client, list[bytes]]) -> None:
+        """The ``/tail/daemon`` message into each subscriber's batch, once a period."""
+        now = time.monotonic()
+        if self._status is None or now - self._status_at < STATUS_PERIOD_S:
+            return
+        subs = [
+            (batch, sub_id)
+            for client, batch in batches.items()
+            for sub_id, channel_id in client.subscriptions.items()
+            if channel_id == self.daemon_id
+        ]
+        if not subs:
+            return
+        self._status_at = now
+        body = struct.pack("<Q", time.time_ns()) + json.dumps(self._status()).encode()
+        for batch, sub_id in subs:
+            batch.append(frame(OP_BINARY, struct.pack("<BI", MESSAGE_DATA, sub_id) + body))
 
     # ---- one connection
 
@@ -359,7 +419,7 @@ class FoxgloveServer:
             if op == "subscribe":
                 for sub in message["subscriptions"]:
                     sub_id, channel_id = int(sub["id"]), int(sub["channelId"])
-                    if channel_id not in self.topics:
+                    if channel_id not in self.topics and channel_id != self.daemon_id:
                         self._reject(client, f"no channel {channel_id}")
                     elif sub_id in client.subscriptions:
                         self._reject(client, f"subscription id {sub_id} is in use")

@@ -19,6 +19,13 @@ fsyncs and renames it, so a file with the final name is always complete (readers
 tick only copies a row into a preallocated buffer; a background thread encodes and writes,
 so recording never delays a valve write.
 
+On a long run, a `DiskGuard` (`tailctl.telemetry.retention`) bounds what recordings take: at
+each chunk boundary, in the writer thread, old recordings are deleted and the free space is
+read; the recording is split into segments (each a complete recording in a folder beside the
+first) every ``segment_s`` of recorded time or at the guard's `segment_bytes`. A recorder that
+stops (disk full, the free space below the margin, any write error) logs one warning,
+``recorder.stopped`` with the reason and the path, and `state` says ``stopped``.
+
 `read_recording(path)` reads either format back into one `Recording`.
 """
 
@@ -35,6 +42,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import structlog
 
 from tailctl.telemetry.recording import (
     FORMAT,
@@ -48,6 +56,9 @@ from tailctl.telemetry.recording import (
 )
 from tailctl.telemetry.recording_mcap import FORMAT_VERSION as MCAP_VERSION
 from tailctl.telemetry.recording_mcap import McapSink, mcap_file, read_mcap_recording
+from tailctl.telemetry.retention import DiskError, DiskGuard
+
+log = structlog.get_logger("tailctl.recorder")
 
 __all__ = ["FORMATS", "Recorder", "Recording", "RecordingError", "is_recording", "read_recording"]
 
@@ -117,6 +128,7 @@ class _NpzSink:
     def __init__(self, path: Path) -> None:
         self.path = path
         self.index = {"ticks": 0, "mocap": 0}
+        self.bytes = 0  # on disk, for the retention's count of the recording being written
 
     def write(self, ticks: Mapping[str, np.ndarray], mocap: Mapping[str, np.ndarray]) -> int:
         written = 0
@@ -127,6 +139,7 @@ class _NpzSink:
             self.index[kind] += 1
             chosen = {k: arrays[k] for k in spec}
             write_atomic(self.path / name, lambda f, a=chosen: np.savez(f, **a))
+            self.bytes += (self.path / name).stat().st_blocks * 512
             written += 1
         return written
 
@@ -139,8 +152,10 @@ class Recorder:
 
     ``tick_row`` and ``mocap_row`` are cheap (a copy into a buffer); sealing hands the arrays
     to a writer thread. ``close()`` seals what is left and waits for the writer. Errors in the
-    writer (disk full…) stop recording, are kept in ``error`` and do not reach the caller's
-    control loop. ``format`` is ``"mcap"`` (format 2) or ``"npz"`` (format 1).
+    writer (disk full…) stop recording, are kept in ``error``, logged once and do not reach
+    the caller's control loop. ``format`` is ``"mcap"`` (format 2) or ``"npz"`` (format 1).
+    ``disk`` bounds the disk use and ``segment_s`` (0 = never) splits a long recording; a
+    segment is a new folder beside ``path``, so ``path`` is the one being written now.
     """
 
     def __init__(
@@ -150,12 +165,17 @@ class Recorder:
         chunk_s: float = 1.0,
         rate_hz: float = 50.0,
         format: str = "mcap",
+        *,
+        disk: DiskGuard | None = None,
+        segment_s: float = 0.0,
     ) -> None:
         if format not in FORMATS:
             raise ValueError(f"recording format {format!r} is not one of {FORMATS}")
         self.path = Path(path)
         self.chunk_s = chunk_s
         self.format = format
+        self.disk = disk
+        self.segment_s = segment_s
         self.path.mkdir(parents=True, exist_ok=True)
         if is_recording(self.path):
             raise FileExistsError(f"{self.path} already holds a recording")
@@ -167,8 +187,10 @@ class Recorder:
         self._queue: queue.Queue[tuple[dict, dict] | None] = queue.Queue()
         self.error: BaseException | None = None
         self.chunks_written = 0
+        self.segments = 1
         self.closed = False
-        full_header = {
+        self._segment_t: float | None = None  # recorded t the current segment began at
+        self._header = {
             "format": FORMAT,
             "version": MCAP_VERSION if format == "mcap" else FORMAT_VERSION,
             "chunk_s": chunk_s,
@@ -179,13 +201,7 @@ class Recorder:
             "started_monotonic": time.monotonic(),
             **(header or {}),
         }
-        self._sink: McapSink | _NpzSink
-        if format == "mcap":
-            self._sink = McapSink(self.path / "recording.mcap", full_header)
-        else:
-            text = json.dumps(full_header, indent=2, sort_keys=True, default=str).encode()
-            write_atomic(self.path / "header.json", lambda f: f.write(text))
-            self._sink = _NpzSink(self.path)
+        self._sink = self._open_sink(self.path, self._header)
         self._writer = threading.Thread(target=self._write_loop, name="recorder", daemon=True)
         self._writer.start()
 
@@ -246,6 +262,30 @@ class Recorder:
             mocap = self._mocap.take() if self._mocap.n else {}
             self._queue.put((ticks, mocap))
 
+    @property
+    def state(self) -> str:
+        """``recording``, ``stopped`` (an error ended it: see `error`) or ``closed``."""
+        if self.error is not None:
+            return "stopped"
+        return "closed" if self.closed else "recording"
+
+    def _open_sink(self, path: Path, header: Mapping[str, Any]) -> McapSink | _NpzSink:
+        if self.format == "mcap":
+            return McapSink(path / "recording.mcap", header)
+        text = json.dumps(header, indent=2, sort_keys=True, default=str).encode()
+        write_atomic(path / "header.json", lambda f: f.write(text))
+        return _NpzSink(path)
+
+    def _sink_bytes(self) -> int:
+        sink = self._sink
+        return sink.path.stat().st_blocks * 512 if isinstance(sink, McapSink) else sink.bytes
+
+    def _stop(self, exc: BaseException) -> None:
+        """Keep the first error and say so once: the journal must tell that recording ended."""
+        if self.error is None:
+            self.error = exc
+            log.warning("recorder.stopped", reason=str(exc), path=str(self.path))
+
     def _write_loop(self) -> None:
         while True:
             item = self._queue.get()
@@ -255,12 +295,48 @@ class Recorder:
                 continue
             try:
                 self.chunks_written += self._sink.write(*item)
+                self._chunk_boundary(item[0])
             except Exception as exc:  # disk full, or a row that cannot be encoded: kept
-                self.error = exc
+                self._stop(exc)
         try:
             self._sink.close()
         except Exception as exc:
-            self.error = self.error or exc
+            self._stop(exc)
+
+    def _chunk_boundary(self, ticks: Mapping[str, np.ndarray]) -> None:
+        """After a chunk is durable: a new segment if one is due, then the disk's bounds."""
+        if ticks:
+            t0, t1 = float(ticks["t"][0]), float(ticks["t"][-1])
+            self._segment_t = t0 if self._segment_t is None else self._segment_t
+            size = self._sink_bytes()
+            limit = None if self.disk is None else self.disk.segment_bytes
+            due = self.segment_s > 0 and t1 - self._segment_t >= self.segment_s
+            if due or (limit is not None and size >= limit):
+                self._rotate(t1)
+        if self.disk is not None:
+            problem = self.disk.after_chunk(self.path, self._sink_bytes())
+            if problem is not None:
+                raise DiskError(problem)
+
+    def _rotate(self, t: float) -> None:
+        """Close this segment and go on in a new folder beside it, with its own header."""
+        self._sink.close()
+        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+        path = self.path.parent / stamp
+        n = 1
+        while path.exists():
+            path, n = self.path.parent / f"{stamp}-{n:03d}", n + 1
+        path.mkdir()
+        self._header = {
+            **self._header,
+            "started_wall": time.time(),
+            "started_monotonic": time.monotonic(),
+            "segment": self.segments,
+            "previous_segment": self.path.name,
+        }
+        self.path, self._segment_t = path, t
+        self._sink = self._open_sink(path, self._header)
+        self.segments += 1
 
     def close(self) -> None:
         if self.closed:
