@@ -89,7 +89,7 @@ def test_a_tight_bound_is_respected_even_when_the_optimum_lies_beyond_it(nets):
 
 def test_pcomp_training_stops_at_its_epoch_cap(nets, tmp_path):
     """P-comp trains at most `PcompConfig.max_epochs` however long the others may train:
-    trained to its validation optimum it tracked worse in closed loop (models/README.md)."""
+    trained to its validation optimum it tracked worse in closed loop (docs/results.md)."""
     from tailctl.learn import pipeline
     from tailctl.learn.dataset import Dataset, SetData
 

@@ -64,7 +64,7 @@ TABLE_I = {
 #: 1.6 (≈ 1–16 kPa on the twin), so tails with narrow or wide hysteresis bands are covered.
 PLAY_STD = (0.1, 0.2, 0.4, 0.8, 1.6)
 
-#: The default (measured best, issues 11 and 12; models/README.md). The estimator, the FK
+#: The default (measured best, issues 11 and 12; docs/models.md). The estimator, the FK
 #: the task-space feedback looks through: the play front end feeding both a linear path (a
 #: 32-tick FIR on pressures and play outputs: a linear Prandtl–Ishlinskii model with
 #: dynamics, started at its ridge solution) and a narrow LSTM (64/64) that learns what is
@@ -76,7 +76,7 @@ PLAY_STD = (0.1, 0.2, 0.4, 0.8, 1.6)
 #: the linear path moved IK off its FIR. What moved the IK family is its loss: a 2-D tip
 #: shows two of the 10 pressure directions, and weighting the error along the other eight by
 #: `UNSEEN_WEIGHT` took the tip error of the IK's pressures through the FK from 6.5 to 3.6 mm
-#: on the paper's 18 twin sets, its pressure RMSE staying at the floor (models/README.md).
+#: on the paper's 18 twin sets, its pressure RMSE staying at the floor (docs/models.md).
 UNSEEN_WEIGHT = 0.1
 DEFAULT = {
     **TABLE_I,

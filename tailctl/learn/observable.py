@@ -6,7 +6,7 @@ bent). A recording's pressures vary along those directions too, and no IK can re
 the tip: as targets they are noise. On 18 sets of one held-out twin tail the FIR's IK error
 was 8.41 kPa (per channel) along the eight hidden directions and 0.58 along the two that
 move the tip, the Table I LSTM's 8.57 and 0.91; on four data sets the FIR comes within 1 %
-of the floor below (models/README.md).
+of the floor below (docs/models.md, *IK, IKP and IK-GRU*).
 
 So the two directions come from a static ridge FK fitted on the training sets, and they are
 used twice: the IK family's loss weights its error off them by `NetSpec.unseen_weight` (the

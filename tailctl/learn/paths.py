@@ -4,7 +4,7 @@ The paper's protocol steps between held pressure states, so its data are jumps a
 poses. The estimator the camera-less loop follows (`tailctl.ppc.pipeline`) is used on slow,
 continuous motion along a path, where the tip sits on a hysteresis branch the settled poses
 rarely show: trained on the paper's sets alone it read the quasi-static polygons of every
-twin tail measured with a lag of a few ticks and an offset of about 1 mm (models/README).
+twin tail measured with a lag of a few ticks and an offset of about 1 mm (docs/models.md).
 This protocol records that regime: each set is a random sequence of segments — polygons at a
 slow (8–25 mm/s) or a fast (25–90 mm/s) speed, and smooth closed curves of three harmonics —
 joined by 1 s glides, turned into pressure set-points by the open-loop PPC of a models folder

@@ -27,7 +27,7 @@ from tailctl.ppc.metadata import FK_NAMES, rmse_keys
 
 Log = Callable[[str], None]
 #: Fine-tuning's rate, as a fraction of the net's own: it refines a solution (measured in
-#: models/README.md, 3 sets of a held-out tail).
+#: docs/results.md, *Choosing the constants*: 3 sets of a held-out tail).
 FINE_TUNE_LR = 0.3
 RECORDED_NETS = ("fk", "estimator", "ik", "ikp", "ik_gru")
 IK_FAMILY = ("ik", "ikp", "ik_gru")
@@ -44,7 +44,7 @@ class PcompConfig:
     batch: int = 100
     test_fraction: float = 0.1
     p_limits: tuple[float, float] = (40.0, 210.0)
-    # Measured in closed loop on the twin (models/README.md): P-comps trained to their
+    # Measured in closed loop on the twin (docs/results.md): P-comps trained to their
     # validation optimum (59–130 epochs) tracked worse than ones stopped near epoch 22,
     # which fit the FK's own errors less. A cap below `TrainConfig.max_epochs`.
     max_epochs: int = 25

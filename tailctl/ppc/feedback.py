@@ -54,7 +54,7 @@ _HISTORY = 128  # ticks of aims kept for pairing (≫ the lag plus the mocap lat
 
 @dataclass(frozen=True)
 class FeedbackTuning:
-    """Constants chosen by measurement on twin tails (see the README's PPC section)."""
+    """Constants chosen by measurement on twin tails (docs/results.md, *Choosing the constants*)."""
 
     lag_ticks: int = 8  # set-point → tip: an aim at tick j is observed at tick j
     max_mm: float = PPCConfig.feedback_max_mm  # largest correction |c − T|

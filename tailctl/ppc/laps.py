@@ -26,7 +26,7 @@ import numpy as np
 
 @dataclass(frozen=True)
 class LapTuning:
-    """Constants measured on the twin (models/README.md, *Learning per lap*)."""
+    """Constants measured on the twin (docs/results.md, *Choosing the constants*)."""
 
     min_period_ticks: int = 50  # 1 s at 50 Hz
     max_period_ticks: int = 1000  # 20 s
