@@ -138,3 +138,12 @@ def test_relative_link_resolves(doc: Path, target: str) -> None:
     assert dest.exists(), f"{_name(doc)}: {target}: no such file"
     if anchor and dest.suffix == ".md":
         assert anchor in _anchors(dest), f"{_name(doc)}: {target}: no such heading"
+
+
+def test_ci_runs_the_readme_test_command() -> None:
+    """CI proves the README's promise only if it runs the very command the README gives."""
+    readme = (ROOT / "README.md").read_text()
+    command = next(
+        line for _, body in FENCE.findall(readme) for line in body.splitlines() if "pytest" in line
+    )
+    assert command in (ROOT / ".ci" / "run").read_text().splitlines()
