@@ -146,7 +146,7 @@ def _change_pct(before: float, after: float) -> float | None:
     return round(100.0 * (after - before) / before, 1) if before else None
 
 
-async def _start_client(address: tuple[str, int], seconds: float) -> asyncio.subprocess.Process:
+async def start_viz_client(address: tuple[str, int], seconds: float) -> asyncio.subprocess.Process:
     """The Foxglove client in its own process; returns once it has subscribed."""
     proc = await asyncio.create_subprocess_exec(
         sys.executable,
@@ -266,7 +266,7 @@ def bench_loop(
                 for name in ("without_client", "with_client") * pairs:
                     client = None
                     if name == "with_client":
-                        client = await _start_client(runtime.viz.address, span)
+                        client = await start_viz_client(runtime.viz.address, span)
                     windows[name].append(await measure(span))
                     if client is not None:
                         out, _ = await client.communicate()

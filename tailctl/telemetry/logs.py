@@ -111,5 +111,10 @@ def flush() -> None:
         _writer.flush()
 
 
+def writer() -> BackgroundWriter | None:
+    """The current background writer (benchmarks time its writes)."""
+    return _writer
+
+
 def dropped_lines() -> int:
     return 0 if _writer is None else _writer.dropped

@@ -17,16 +17,23 @@ The mock chips keep a timestamped history of every transfer for tests to assert 
 1 kB a tick, 3.6 MB a minute); the soak empties those histories every few seconds, so the
 RSS it prints is the daemon's and the twin's, not the test rig's tape.
 
+* a Foxglove client in its own process (`tailctl.bench.foxglove_client`) subscribes to the
+  live view, as a lab's laptop would.
+
 It prints a progress line per minute and then the figures: tick lateness p50/p99/max,
-overruns and the longest overrun streak, RSS at start (after a warm-up) and end, drops by
-reason, HOLD/SAFE transitions with reasons, gaps bridged, telemetry frames and how complete
-the recording is. A benchmark, not a CI test: it asserts nothing.
+overruns and the longest overrun streak, RSS as a slope after ``--warmup-min`` (least squares
+over a sample every 10 s), the collector's figures, drops by reason, HOLD/SAFE transitions with
+reasons, gaps bridged, telemetry frames and how complete the recording is, and every tick that
+started more than 5 ms late with what the host and the daemon's threads were doing then
+(`host_probe`). ``--tracemalloc`` adds the Python heap's growth after the warm-up, by line.
+A benchmark, not a CI test: it asserts nothing.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import json
 import math
 import socket
@@ -34,11 +41,13 @@ import sys
 import tempfile
 import threading
 import time
+import tracemalloc
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from tailctl.bench.loop import start_viz_client
 from tailctl.config import load, with_backend
 from tailctl.control.safety import Command, State, Transition
 from tailctl.daemon import Runtime, TickRecord, recording_header
@@ -50,14 +59,16 @@ from tailctl.ppc.pipeline import pipeline_from_config
 from tailctl.sim import SimRig, WallClockRunner
 from tailctl.telemetry import logs
 from tailctl.telemetry.recorder import Recorder, read_recording
+from tailctl.telemetry.recording_mcap import McapSink
 from tailctl.telemetry.sdnotify import Notifier
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/: the shared link model
+from host_probe import LATE_S, HostProbe  # tests/bench/: beside this script
 from lossy import LossyLink
 
 CHUNK = 10
 STOP = "soak done"
-WARMUP_S = 30.0
+RSS_EVERY_S = 10.0
 
 
 def rss_mb() -> float:
@@ -89,6 +100,7 @@ class SoakRuntime(Runtime):
         super().__init__(*args, **kw)
         self.transitions: list[Transition] = []
         self.lateness = np.full(ticks, np.nan)
+        self.deadline = np.full(ticks, np.nan)
         self.longest_streak = 0
         publish = self.daemon.on_tick
         assert publish is not None
@@ -98,6 +110,7 @@ class SoakRuntime(Runtime):
             loop = self.daemon.loop
             if record.tick <= len(self.lateness):
                 self.lateness[record.tick - 1] = loop.last_lateness_s
+                self.deadline[record.tick - 1] = record.t
             self.longest_streak = max(self.longest_streak, loop.streak)
 
         self.daemon.on_tick = on_tick
@@ -202,18 +215,71 @@ class Subscriber(threading.Thread):
                 self.frames += 1
 
 
-def soak(minutes: float, seed: int, out: Path) -> dict[str, Any]:
+def rss_slope_mb_h(samples: list[tuple[float, float]], after_s: float) -> float:
+    """Least-squares slope of RSS (MB) over time (h), from ``after_s`` on."""
+    pts = np.array([(t, mb) for t, mb in samples if t >= after_s])
+    if len(pts) < 3:
+        return math.nan
+    return float(np.polyfit(pts[:, 0] / 3600.0, pts[:, 1], 1)[0])
+
+
+def late_ticks(
+    runtime: SoakRuntime, probe: HostProbe, period: float, first: int, end: int
+) -> list[dict]:
+    """The ticks ``first..end-1`` (0-based) that started more than `LATE_S` late, with the
+    probes' causes (asked while the probes still hold that time)."""
+    lat, deadline = runtime.lateness[first:end], runtime.deadline[first:end]
+    out = []
+    for i in np.flatnonzero(lat > LATE_S):
+        d, late = float(deadline[i]), float(lat[i])
+        causes = probe.causes(d + late, d, period) or ["unexplained"]
+        out.append({"tick": first + int(i) + 1, "late_ms": round(late * 1e3, 2), "causes": causes})
+    return out
+
+
+def cause_counts(late: list[dict]) -> dict[str, int]:
+    """How many late ticks each kind of cause overlapped (a tick may have several)."""
+    counts: dict[str, int] = {}
+    for row in late:
+        for kind in {c.split(" (")[0].split(" on ")[0] for c in row["causes"]}:
+            counts[kind] = counts.get(kind, 0) + 1
+    return dict(sorted(counts.items(), key=lambda kv: -kv[1]))
+
+
+class TimedStream:
+    """The log writer's stream, each write and flush timed as a probe event."""
+
+    def __init__(self, stream: Any, probe: HostProbe) -> None:
+        self._stream = stream
+        self.write = stream.write
+        self.flush = stream.flush
+        probe.wrap(self, "write", "log write")
+        probe.wrap(self, "flush", "log write")
+
+
+def soak(minutes: float, seed: int, out: Path, warmup_min: float, trace: bool) -> dict[str, Any]:
     import dataclasses
 
     cfg = with_backend(load(None), "mock")
-    cfg = dataclasses.replace(cfg, net=dataclasses.replace(cfg.net, bind="127.0.0.1", port=0))
+    cfg = dataclasses.replace(
+        cfg,
+        net=dataclasses.replace(cfg.net, bind="127.0.0.1", port=0),
+        viz=dataclasses.replace(cfg.viz, enabled=True, bind="127.0.0.1", port=0),
+    )
     seconds = minutes * 60.0
+    warmup_s = min(warmup_min * 60.0, seconds / 2)
+    period = 1.0 / cfg.control.rate_hz
     rss_launch = rss_mb()
+    probe = HostProbe().start()
+    if logs.writer() is not None:
+        logs.writer().stream = TimedStream(logs.writer().stream, probe)
     rig = SimRig(cfg, seed=seed)
     rig.buses.i2c.faults.nack_every = 100
+    probe.wrap(rig.twin, "step", "twin step (test rig)", min_s=0.002)
     recorder = Recorder(
         out, recording_header(rig.cfg), chunk_s=cfg.recorder.chunk_s, rate_hz=cfg.control.rate_hz
     )
+    probe.wrap(McapSink, "write", "recorder chunk write")  # every segment's
     runtime = SoakRuntime(
         rig.cfg,
         rig.hardware,
@@ -227,24 +293,41 @@ def soak(minutes: float, seed: int, out: Path) -> dict[str, Any]:
     runner = WallClockRunner(rig.twin).start()
     stop = threading.Event()
     figures: dict[str, Any] = {}
+    rss: list[tuple[float, float]] = []
+    heap: dict[str, Any] = {}
 
     async def main() -> int:
         task = asyncio.ensure_future(runtime.run())
-        while runtime.publisher is None:
+        while daemon.ticks == 0 and not task.done():
             await asyncio.sleep(0.01)
+        if runtime.viz is None:
+            raise RuntimeError(f"soak: the live view did not start: {runtime.viz_error}")
+        probe.wrap(runtime.viz, "flush", "live-view flush")
+        viewer = await start_viz_client(runtime.viz.address, seconds + 60.0)
         address = runtime.server.address
         threads = [Quadruped(address, stop, seed), Fuzzer(address, stop, seed)]
         threads.append(Subscriber(address, stop))
         for th in threads:
             th.start()
         wall0 = time.monotonic()
-        rss_start = None
-        next_report = wall0 + 60.0
+        next_report, next_rss = wall0 + 60.0, wall0
+        gen2_start = None
+        late: list[dict] = []
+        checked = 0
         while (now := time.monotonic()) - wall0 < seconds and not task.done():
             await asyncio.sleep(0.5)
             forget_bus_histories(rig.buses)
-            if rss_start is None and now - wall0 >= WARMUP_S:
-                rss_start = rss_mb()
+            done = max(checked, daemon.ticks - 1)  # the newest tick may be mid-way
+            late += late_ticks(runtime, probe, period, checked, done)
+            checked = done
+            if now >= next_rss:
+                next_rss += RSS_EVERY_S
+                rss.append((now - wall0, rss_mb()))
+            if gen2_start is None and now - wall0 >= warmup_s:
+                gen2_start = len(gc.get_objects(generation=2))
+                if trace:
+                    tracemalloc.start(8)
+                    heap["start"] = tracemalloc.take_snapshot()
             if now >= next_report:
                 next_report += 60.0
                 lat = runtime.lateness[: daemon.ticks] * 1e6
@@ -255,11 +338,17 @@ def soak(minutes: float, seed: int, out: Path) -> dict[str, Any]:
                     f"transitions {len(runtime.transitions)}",
                     flush=True,
                 )
+        if trace and "start" in heap:
+            growth = tracemalloc.take_snapshot().compare_to(heap["start"], "lineno")
+            heap["top"] = [str(stat) for stat in growth[:12]]
+            tracemalloc.stop()
+        gen2_end = len(gc.get_objects(generation=2))
         stop.set()
         for th in threads:
             th.join()
+        viewer.terminate()
+        await viewer.wait()
         wall = time.monotonic() - wall0
-        rss_end = rss_mb()
         run_ticks = daemon.ticks
         daemon.inputs.request_stop(STOP)
         code = await task
@@ -270,6 +359,7 @@ def soak(minutes: float, seed: int, out: Path) -> dict[str, Any]:
         lat = lat[np.isfinite(lat)]
         gate = runtime.server.gate
         t0 = runtime.transitions[0].t
+        late += late_ticks(runtime, probe, period, checked, run_ticks)
         figures.update(
             minutes=round(wall / 60, 2),
             ticks=daemon.ticks,
@@ -283,10 +373,18 @@ def soak(minutes: float, seed: int, out: Path) -> dict[str, Any]:
             longest_overrun_streak=runtime.longest_streak,
             rss_mb={
                 "launch": round(rss_launch, 1),
-                f"after_{WARMUP_S:g}_s": round(rss_start or math.nan, 1),
-                "end": round(rss_end, 1),
-                "growth_after_warmup": round(rss_end - (rss_start or math.nan), 2),
+                f"after_{warmup_s / 60:g}_min": round(
+                    next((mb for t, mb in rss if t >= warmup_s), math.nan), 1
+                ),
+                "end": round(rss[-1][1], 1),
+                "slope_mb_per_h_after_warmup": round(rss_slope_mb_h(rss, warmup_s), 3),
             },
+            gc={
+                "gen2_objects_after_warmup": gen2_start,
+                "gen2_objects_end": gen2_end,
+            },
+            host=probe.host_summary(),
+            late_ticks={"count": len(late), "by_cause": cause_counts(late), "ticks": late},
             target_stream={
                 "datagrams": quad.link.lost_count + quad.sent,
                 "lost_on_link": quad.link.lost_count,
@@ -318,6 +416,8 @@ def soak(minutes: float, seed: int, out: Path) -> dict[str, Any]:
             twin_late_s=round(runner.late_s, 3),
             sched=runtime.loop_thread.sched,
         )
+        if "top" in heap:
+            figures["python_heap_growth_after_warmup"] = heap["top"]
         return code
 
     try:
@@ -326,6 +426,8 @@ def soak(minutes: float, seed: int, out: Path) -> dict[str, Any]:
         recorder.close()
         rig.hardware.close()
         runner.stop()
+        probe.stop()
+    figures["gc"]["unreachable_at_exit"] = gc.collect()
     rec = read_recording(out)
     ticks = rec.ticks["tick"]
     t = rec.ticks["t"]
@@ -350,12 +452,18 @@ def main() -> int:
     parser.add_argument("--minutes", type=float, default=30.0)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, help="recording folder (new; default: a temp dir)")
+    parser.add_argument(
+        "--warmup-min", type=float, default=10.0, help="minutes before the RSS slope starts"
+    )
+    parser.add_argument(
+        "--tracemalloc", action="store_true", help="also the Python heap's growth (slower)"
+    )
     parser.add_argument("--json", action="store_true", help="the figures as one JSON object")
     args = parser.parse_args()
     logs.configure("warning", "json")
     with tempfile.TemporaryDirectory(prefix="tailctl-soak-") as tmp:
         out = args.out or Path(tmp) / "recording"
-        figures = soak(args.minutes, args.seed, out)
+        figures = soak(args.minutes, args.seed, out, args.warmup_min, args.tracemalloc)
     logs.flush()
     if args.json:
         print(json.dumps(figures))
