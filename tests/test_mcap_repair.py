@@ -126,7 +126,7 @@ def test_the_verb_writes_elsewhere_with_out(tmp_path: Path, capsys) -> None:
     original = crashed.read_bytes()
     out = tmp_path / "fixed.mcap"
     assert main(["recording", "repair", str(crashed), "--out", str(out)]) == 0
-    assert "cut short, ends where its data stops" in capsys.readouterr().out
+    assert "12 messages in 3 chunks, indexed; cut short: record at byte" in capsys.readouterr().out
     assert crashed.read_bytes() == original and len(_seek_all(out)[0]) == 12
     assert main(["recording", "repair", str(crashed), "--out", str(out)]) == 2
     assert "exists (not overwritten)" in capsys.readouterr().err

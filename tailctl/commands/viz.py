@@ -59,7 +59,7 @@ def _repair(args: argparse.Namespace) -> int:
             backup.unlink(missing_ok=True)
         raise UsageError(f"recording repair: {exc}") from exc
     (r,) = done
-    how = f"cut short, ends where its data stops ({r.stopped})" if r.stopped else "was complete"
+    how = f"cut short: {r.stopped}" if r.stopped else "was complete"
     kept = f"; the original is {backup}" if backup else ""
     chunks = f"{r.chunks} chunk{'' if r.chunks == 1 else 's'}"
     print(f"{src} -> {dest}: {r.messages} messages in {chunks}, indexed; {how}{kept}")

@@ -4,7 +4,9 @@ one chunk per recorder chunk, each fsynced (see `tailctl.telemetry.mcap`).
 
 Foxglove, PlotJuggler and the reference ``mcap`` reader open it. A file a crash cut short
 has no summary: readers that walk it front to back (`read_mcap_recording` here;
-``mcap.reader.NonSeekingReader`` of the reference library) get every complete chunk.
+``mcap.reader.NonSeekingReader`` of the reference library) get every complete chunk, and
+`tailctl recording repair` (`tailctl.telemetry.mcap_repair`) gives it back its summary for
+the indexed ones (Foxglove's).
 """
 
 from __future__ import annotations
