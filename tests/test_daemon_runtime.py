@@ -14,12 +14,15 @@ from collections.abc import Callable
 
 import numpy as np
 import pytest
+from structlog.testing import capture_logs
 
+from tailctl.cli import main
 from tailctl.config import Config, ConfigError, load, with_backend
 from tailctl.control.safety import State
 from tailctl.daemon import Runtime
 from tailctl.hal.rig import MockBuses, mock_buses, open_hardware
 from tailctl.hal.valves import valve_openings
+from tailctl.net.client import TailClient
 from tailctl.net.protocol import (
     Command,
     Kind,
@@ -27,6 +30,8 @@ from tailctl.net.protocol import (
     encode_request,
     encode_samples,
 )
+from tailctl.telemetry.recorder import Recorder, is_recording
+from tailctl.telemetry.retention import DiskGuard, Policy
 from tailctl.telemetry.sdnotify import Notifier
 
 
@@ -35,9 +40,14 @@ def local_cfg() -> Config:
     return dataclasses.replace(cfg, net=dataclasses.replace(cfg.net, bind="127.0.0.1", port=0))
 
 
-def serve(cfg: Config, buses: MockBuses, drive: Callable[[Runtime], None]) -> tuple[Runtime, int]:
+def serve(
+    cfg: Config,
+    buses: MockBuses,
+    drive: Callable[[Runtime], None],
+    recorder: Recorder | None = None,
+) -> tuple[Runtime, int]:
     """Run the daemon on the main thread until ``drive`` (on a helper thread) makes it stop."""
-    runtime = Runtime(cfg, open_hardware(cfg, buses), notifier=Notifier({}))
+    runtime = Runtime(cfg, open_hardware(cfg, buses), notifier=Notifier({}), recorder=recorder)
     failure: list[BaseException] = []
 
     def driver() -> None:
@@ -247,3 +257,48 @@ def test_refused_realtime_scheduling_falls_back_to_normal(monkeypatch):
     loop.join(5.0)
     assert loop.error is None and loop.sched == "other"
     assert daemon.ticks == 1 and daemon.supervisor.reason == "one tick"
+
+
+def test_a_full_disk_ends_the_recording_not_the_daemon(tmp_path, capsys):
+    """ENOSPC from the kernel (/dev/full under the next chunk's temp file): one warning with
+    the reason and the path, the tick goes on, and STATUS shows the stopped recorder and the
+    recording disk's free space."""
+    cfg = local_cfg()
+    root = tmp_path / "recordings"
+    disk = DiskGuard(root, Policy(), is_recording)
+    disk.check_start()
+    recorder = Recorder(root / "run", chunk_s=0.1, format="npz", disk=disk)
+    for k in range(3, 1000):
+        (root / "run" / f"ticks-{k:06d}.npz.tmp").symlink_to("/dev/full")
+    seen: dict[str, object] = {}
+
+    def drive(runtime: Runtime) -> None:
+        deadline = time.monotonic() + 30
+        while recorder.error is None:
+            assert time.monotonic() < deadline, "the recorder never hit the full disk"
+            time.sleep(0.01)
+        ticks = runtime.daemon.ticks
+        while runtime.daemon.ticks < ticks + 25:  # half a second more of ticks
+            assert time.monotonic() < deadline, "the daemon stopped ticking"
+            time.sleep(0.01)
+        with TailClient(*runtime.server.address) as client:
+            seen.update(client.status())
+        seen["cli"] = main(["status", "--port", str(runtime.server.address[1])])
+        seen["view"] = runtime.view_status()  # the live view's /tail/daemon message
+        runtime.daemon.inputs.request_stop("test over")
+
+    with capture_logs() as logs:
+        runtime, code = serve(cfg, mock_buses(cfg), drive, recorder=recorder)
+        recorder.close()
+    assert code == 0 and runtime.loop_thread.error is None
+    rec = seen["recorder"]
+    assert rec["state"] == "stopped" and rec["chunks"] == 3  # type: ignore[index]
+    assert rec["error"] == "[Errno 28] No space left on device"  # type: ignore[index]
+    assert rec["dir"] == str(root) and rec["free_mb"] > 0  # type: ignore[index,operator]
+    stopped = [e for e in logs if e["event"] == "recorder.stopped"]
+    assert len(stopped) == 1 and stopped[0]["path"] == str(root / "run")
+    assert stopped[0]["log_level"] == "warning"
+    assert seen["cli"] == 0 and seen["view"]["recorder"] == rec  # type: ignore[index]
+    line = f"recorder   STOPPED ([Errno 28] No space left on device) at {root / 'run'}; "
+    line += f"{rec['free_mb']} MB free on {root}, recordings "  # type: ignore[index]
+    assert line in capsys.readouterr().out

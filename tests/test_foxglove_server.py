@@ -162,3 +162,25 @@ def test_the_tick_asks_for_a_flush_once_its_rows_span_a_period(served: Served) -
         got = [client.message() for _ in range(10)]
         assert [g[0] for g in got] == [sub] * 10
         assert [json.loads(g[2])["tick"] for g in got] == list(range(101, 111))
+
+
+def test_the_daemon_channel_carries_the_recorder_and_its_disk() -> None:
+    """``/tail/daemon`` (live view only): what `Runtime.view_status` says, with a flush."""
+    said = {
+        "state": "RUN",
+        "reason": "targets",
+        "recorder": {"state": "stopped", "error": "[Errno 28] No space left on device",
+                     "free_mb": 0.4, "used_mb": 12.5, "max_mb": 2048.0},
+    }  # fmt: skip
+    served = Served(status=lambda: said)  # type: ignore[arg-type]
+    try:
+        client, channels = _connect(served)
+        with client:
+            (sub,) = client.subscribe([channels["/tail/daemon"]])
+            served.until(lambda: served.subscribed() == 1)
+            served.flush(3)
+            sub_id, _stamp, payload = client.message()  # type: ignore[misc]
+            assert sub_id == sub and json.loads(payload) == said
+    finally:
+        served.close()
+    assert "/tail/daemon" not in {s.topic for s in FoxgloveServer("", 0, Clock(0, 0)).specs}
