@@ -183,3 +183,26 @@ def test_writer_never_overwrites(tmp_path: Path) -> None:
     with pytest.raises(FileExistsError):
         McapWriter(path, CHANNELS, "test")
     assert path.read_bytes() == copy.read_bytes()
+
+
+def test_the_writers_memory_does_not_grow_with_the_chunks(tmp_path: Path) -> None:
+    """The chunk indexes wait on disk: 2,000 more chunks (half an hour of a recording) cost
+    the writer no memory, and the summary still indexes every chunk."""
+    import tracemalloc
+
+    writer = McapWriter(tmp_path / "long.mcap", CHANNELS, "test", durable=False)
+    tracemalloc.start()
+    for k in range(100):
+        writer.write_chunk(_chunk(k))
+    before = tracemalloc.get_traced_memory()[0]
+    for k in range(100, 2100):
+        writer.write_chunk(_chunk(k))
+    grown = tracemalloc.get_traced_memory()[0] - before
+    tracemalloc.stop()
+    writer.close()
+    assert grown < 8_000  # in memory, 2,000 chunk indexes were ≈ 250 kB
+    with open(tmp_path / "long.mcap", "rb") as f:
+        summary = SeekingReader(f).get_summary()
+    assert summary is not None and len(summary.chunk_indexes) == 2100
+    assert summary.statistics is not None and summary.statistics.message_count == 4 * 2100
+    assert list(tmp_path.iterdir()) == [tmp_path / "long.mcap"]

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import os
 import struct
+import tempfile
 import zlib
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -93,7 +94,11 @@ class ChannelSpec:
 class McapWriter:
     """Appends records to one MCAP file; with ``durable`` each call is fsynced before it
     returns. ``target`` is a new file's path (never overwritten) or an open binary file
-    positioned at its start, which `close` finishes but leaves open."""
+    positioned at its start, which `close` finishes but leaves open.
+
+    The chunk indexes wait for the summary in an unnamed file beside the target (gone with
+    the process, however it ends), not in memory: a recording grows by a chunk a second for
+    as long as the daemon runs, and its writer's memory must not."""
 
     def __init__(
         self,
@@ -103,11 +108,15 @@ class McapWriter:
         profile: str = "",
         durable: bool = True,
     ) -> None:
+        spill_dir: Path | None = None
         if isinstance(target, str | Path):
             self._f: BinaryIO = open(target, "xb")  # noqa: SIM115 (kept open across chunks)
             self._owned = True
+            spill_dir = Path(target).parent
         else:
             self._f, self._owned = target, False
+        self._chunk_indexes = tempfile.TemporaryFile(dir=spill_dir)  # noqa: SIM115 (as _f)
+        self.chunks = 0
         self.durable = durable
         self.closed = False
         self._crc = 0
@@ -115,7 +124,6 @@ class McapWriter:
         self._schemas: dict[int, bytes] = {}
         self._channels: dict[int, bytes] = {}
         self._indexes: dict[int, list[bytes]] = {
-            OP_CHUNK_INDEX: [],
             OP_ATTACHMENT_INDEX: [],
             OP_METADATA_INDEX: [],
         }
@@ -128,10 +136,6 @@ class McapWriter:
             self.schema(c.id, c.schema_name, c.schema_encoding, c.schema.encode())
             self.channel(c.id, c.id, c.topic, c.encoding)
         self._commit()
-
-    @property
-    def chunks(self) -> int:
-        return len(self._indexes[OP_CHUNK_INDEX])
 
     def _write(self, data: bytes) -> int:
         """Write (not yet durable); returns the offset the data starts at."""
@@ -149,8 +153,9 @@ class McapWriter:
     def schema(
         self, schema_id: int, name: str, encoding: str, data: bytes, in_chunk: bool = False
     ) -> None:
-        """A Schema record, kept for the summary; ``in_chunk``: it sits in a chunk already
-        written (so it is only summarised). Durable with the next committed record."""
+        """A Schema record, kept for the summary; ``in_chunk``: it sits inside a chunk's
+        records (written by `chunk`), so only the summary gets it. Durable with the next
+        committed record."""
         body = struct.pack("<H", schema_id) + _str(name) + _str(encoding)
         rec = record(OP_SCHEMA, body + struct.pack("<I", len(data)) + data)
         self._schemas[schema_id] = rec
@@ -232,7 +237,8 @@ class McapWriter:
         index = struct.pack("<QQQQ", start, end, at, len(chunk)) + _counts(offsets)
         index += struct.pack("<Q", pos - at - len(chunk)) + _str("")
         index += struct.pack("<QQ", len(records), len(records))
-        self._indexes[OP_CHUNK_INDEX].append(record(OP_CHUNK_INDEX, index))
+        self._chunk_indexes.write(record(OP_CHUNK_INDEX, index))
+        self.chunks += 1
         if times:
             self._start = start if self._start is None else min(self._start, start)
             self._end = max(self._end, end)
@@ -251,14 +257,18 @@ class McapWriter:
             len(self._channels),
             len(self._indexes[OP_ATTACHMENT_INDEX]),
             len(self._indexes[OP_METADATA_INDEX]),
-            len(self._indexes[OP_CHUNK_INDEX]),
+            self.chunks,
             self._start or 0,
             self._end,
         )
+        self._chunk_indexes.seek(0)
+        chunk_indexes = self._chunk_indexes.read()
+        self._chunk_indexes.close()
         groups = {
             OP_SCHEMA: list(self._schemas.values()),
             OP_CHANNEL: list(self._channels.values()),
             OP_STATISTICS: [record(OP_STATISTICS, stats + _counts(self.counts))],
+            OP_CHUNK_INDEX: [chunk_indexes] if chunk_indexes else [],
             **self._indexes,
         }
         summary_start = pos = self._offset
