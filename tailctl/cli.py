@@ -90,6 +90,17 @@ def common_options() -> argparse.ArgumentParser:
     return common
 
 
+def add_plant_option(parser: argparse.ArgumentParser) -> None:
+    """``--plant``: which twin family ``--sim`` runs (`tailctl.sim.plant`, docs/plants.md)."""
+    parser.add_argument(
+        "--plant",
+        choices=("chain", "continuum"),
+        default="chain",
+        help="--sim: the twin's family: chain (the MuJoCo jointed chain, default) or "
+        "continuum (constant-curvature segments, underdamped, Bouc-Wen hysteresis)",
+    )
+
+
 def config_from_args(args: argparse.Namespace) -> Config:
     cfg = load(getattr(args, "config", None))
     if getattr(args, "mock", False):

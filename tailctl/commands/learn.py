@@ -16,7 +16,14 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from tailctl.cli import EXIT_FAULT, EXIT_OK, UsageError, config_from_args, needs_extra
+from tailctl.cli import (
+    EXIT_FAULT,
+    EXIT_OK,
+    UsageError,
+    add_plant_option,
+    config_from_args,
+    needs_extra,
+)
 
 if TYPE_CHECKING:  # imported inside the handlers at run time (torch, onnxruntime)
     from tailctl.config import Config
@@ -71,19 +78,23 @@ def _command_line(
 # ---------------------------------------------------------------------------------- record
 
 
-def _twin_overrides(items: Sequence[str]) -> dict[str, float | tuple[float, ...]]:
-    """``KEY=VALUE`` (``KEY=A,B,C`` for a tuple field) words → TwinParams overrides; a bad
-    one is a usage error."""
+def _twin_overrides(
+    items: Sequence[str], plant: str = "chain"
+) -> dict[str, float | tuple[float, ...]]:
+    """``KEY=VALUE`` (``KEY=A,B,C`` for a tuple field) words → overrides of the plant's
+    parameters (TwinParams, or ContinuumParams for the continuum); a bad one is a usage
+    error."""
     import dataclasses
 
-    from tailctl.sim.params import TwinParams
+    from tailctl.sim.plant import nominal
 
-    fields = {f.name for f in dataclasses.fields(TwinParams)}
+    kind = type(nominal(plant))
+    fields = {f.name for f in dataclasses.fields(kind)}
     out: dict[str, float | tuple[float, ...]] = {}
     for item in items:
         key, sep, value = item.partition("=")
         if not sep or key not in fields:
-            raise UsageError(f"--twin {item!r}: give KEY=VALUE with KEY a TwinParams field")
+            raise UsageError(f"--twin {item!r}: give KEY=VALUE with KEY a {kind.__name__} field")
         try:
             numbers = tuple(float(v) for v in value.split(","))
         except ValueError:
@@ -130,10 +141,11 @@ def _record(args: argparse.Namespace) -> int:
 
         if args.sim:
             try:
+                overrides = _twin_overrides(args.twin, args.plant)
                 params = acquire.twin_params(
-                    args.randomise, args.seed, index, args.tail, _twin_overrides(args.twin)
+                    args.randomise, args.seed, index, args.tail, overrides, args.plant
                 )
-            except ValueError as exc:  # TwinParams refuses an inconsistent tail
+            except ValueError as exc:  # the parameters refuse an inconsistent tail
                 raise UsageError(f"record: {exc}") from None
             path = acquire.record_set_sim(cfg, schedule, out, params, args.seed + index, progress)
         else:
@@ -359,12 +371,14 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         metavar="SEED",
         help="--sim: one randomised tail drawn with SEED for every set (a held-out tail)",
     )
+    add_plant_option(rec)
     rec.add_argument(
         "--twin",
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="--sim: set a twin parameter (tailctl.sim.params.TwinParams), repeatable",
+        help="--sim: set a twin parameter (tailctl.sim.params.TwinParams; with --plant "
+        "continuum tailctl.sim.continuum_params.ContinuumParams), repeatable",
     )
     rec.add_argument(
         "--no-randomise",

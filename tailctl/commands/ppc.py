@@ -13,6 +13,7 @@ from tailctl.cli import (
     EXIT_FAULT,
     EXIT_OK,
     UsageError,
+    add_plant_option,
     bench_group,
     config_from_args,
     needs_extra,
@@ -50,6 +51,8 @@ def _eval(args: argparse.Namespace) -> int:
         raise UsageError("--noise-draws draws the twin's noise: add --sim")
     if args.oracle is not None and not args.sim:
         raise UsageError("--oracle re-runs cases on the twin: add --sim")
+    if args.plant != "chain" and (not args.sim or args.coordinated):
+        raise UsageError("--plant picks the closed loop's twin: add --sim (not --coordinated)")
     if args.oracle is not None and args.oracle < 1:
         raise UsageError(f"--oracle wants at least 1 run, got {args.oracle}")
 
@@ -86,7 +89,14 @@ def _eval(args: argparse.Namespace) -> int:
     try:
         held_out = "held-out" if args.tail is None else f"tail-{args.tail}"
         runs = evaluate.run_suite(
-            models, cfg, _speeds(args.speeds), args.loops, progress, held_out, args.noise_draws
+            models,
+            cfg,
+            _speeds(args.speeds),
+            args.loops,
+            progress,
+            held_out,
+            args.noise_draws,
+            args.plant,
         )
     except (ModelError, PipelineError) as exc:
         print(f"tailctl: eval: {exc}", file=sys.stderr)
@@ -125,7 +135,9 @@ def _oracle(cfg: Config, models: Models, args: argparse.Namespace) -> int:
     for shape in evaluate.NON_STATIC:
         for speed in _speeds(args.speeds):
             case = evaluate.Case(shape, speed, args.loops)
-            row = oracle.iterate(cfg, models, case, tuning, tail=tail, progress=progress).row()
+            row = oracle.iterate(
+                cfg, models, case, tuning, tail=tail, progress=progress, plant=args.plant
+            ).row()
             text = (
                 f"oracle {shape:<8} {speed:>5g} mm/s [{tail}]  feedback "
                 f"{row['feedback_nrmse_pct']:5.2f} %  learned aims best "
@@ -159,7 +171,16 @@ def _demo(args: argparse.Namespace) -> int:
         flush=True,
     )
     try:
-        result = demo.run(cfg, directory, mode, args.speed, args.loops, args.port, mocap=args.mocap)
+        result = demo.run(
+            cfg,
+            directory,
+            mode,
+            args.speed,
+            args.loops,
+            args.port,
+            mocap=args.mocap,
+            plant=args.plant,
+        )
     except (ModelError, PipelineError) as exc:
         print(f"tailctl: demo: {exc}", file=sys.stderr)
         return EXIT_FAULT
@@ -289,6 +310,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         help="--sim: the closed-loop rows off the default twin run on the tail that "
         "`record --sim --tail SEED` records (e.g. the one fine-tuned on), not the held-out one",
     )
+    add_plant_option(ev)
     ev.add_argument(
         "--noise-draws",
         type=int,
@@ -330,6 +352,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         help="the twin's camera sends MOCAP datagrams (feedback from mocap, not the estimate)",
     )
     dm.add_argument("--out", default="demo-report", metavar="DIR", help="where plots go")
+    add_plant_option(dm)
     dm.set_defaults(func=_demo)
     needs_extra(dm, "sim")
 

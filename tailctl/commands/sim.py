@@ -1,4 +1,5 @@
-"""`tailctl sim step|workspace|hysteresis|bench`: characterise the digital twin."""
+"""`tailctl sim step|workspace|hysteresis|bench`: characterise the digital twin (either
+plant family, ``--plant chain|continuum``)."""
 
 from __future__ import annotations
 
@@ -8,18 +9,19 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from tailctl.cli import EXIT_OK, UsageError, config_from_args, needs_extra
+from tailctl.cli import EXIT_OK, UsageError, add_plant_option, config_from_args, needs_extra
 
 if TYPE_CHECKING:
-    from tailctl.sim.params import TwinParams
+    from tailctl.sim.plant import PlantParams
 
 
-def _params(args: argparse.Namespace) -> TwinParams:
-    from tailctl.sim.params import Randomisation, TwinParams, randomised
+def _params(args: argparse.Namespace) -> PlantParams:
+    """The ``--plant`` family's nominal tail, or with ``--randomise`` one drawn from the seed."""
+    from tailctl.sim.plant import nominal, per_set
 
     if args.randomise:
-        return randomised(TwinParams(), np.random.default_rng(args.seed), Randomisation())
-    return TwinParams()
+        return per_set(args.plant, np.random.default_rng(args.seed))
+    return nominal(args.plant)
 
 
 def _emit(args: argparse.Namespace, figures: dict[str, Any], lines: list[str]) -> None:
@@ -169,6 +171,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         "--randomise", action="store_true", help="draw domain-randomised twin parameters"
     )
     twin.add_argument("--json", action="store_true", help="print the figures as one JSON object")
+    add_plant_option(twin)
     p = sub.add_parser("sim", help="characterise the digital twin (needs the sim extra)")
     needs_extra(p, "sim")
     verbs = p.add_subparsers(dest="sim_verb", metavar="VERB", required=True)

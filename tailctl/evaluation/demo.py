@@ -135,17 +135,20 @@ def run(
     port: int | None = None,
     shapes: tuple[str, ...] = SHAPES,
     mocap: bool = False,
+    plant: str = "chain",
 ) -> DemoResult:
     """Run the daemon on the twin, stream the shapes over UDP, score each one.
 
     The task-space feedback is the config's (``ppc.feedback``); with ``mocap`` the twin's
     camera sends its frames to the daemon as MOCAP datagrams, as a lab's mocap host would.
+    ``plant`` is the twin's family (`tailctl.sim.plant`), its nominal tail.
     """
     from tailctl.control.safety import State
     from tailctl.daemon import Runtime, TickRecord
     from tailctl.net.client import TailClient
     from tailctl.sim import SimRig, WallClockRunner
     from tailctl.sim.mocap import mocap_datagrams
+    from tailctl.sim.plant import nominal
     from tailctl.telemetry import logs
 
     cfg = demo_config(cfg, port)
@@ -165,7 +168,7 @@ def run(
     marks: list[tuple[int, int]] = []
     frames = [0]
     errors: list[BaseException] = []
-    with SimRig(cfg) as rig:
+    with SimRig(cfg, params=nominal(plant)) as rig:
         runner = WallClockRunner(rig.twin)
         runtime = Runtime(rig.cfg, rig.hardware, pipeline=pipeline, viz_default=True)
         publish = runtime.daemon.on_tick

@@ -32,7 +32,7 @@ from tailctl.ppc.feedback import SOURCES, TipFeedback
 from tailctl.ppc.pipeline import Models, Pipeline, feedback_from_config
 
 if TYPE_CHECKING:
-    from tailctl.sim.params import TwinParams
+    from tailctl.sim.plant import PlantParams
 
 SETTLE_S = 2.0
 #: Targets sent ahead of the current tick in every TARGET chunk (covers IKP's 10).
@@ -172,6 +172,7 @@ def closed_loop(
     chunk: int = CHUNK,
     lost: Callable[[int], bool] | None = None,
     tip_feedback: TipFeedback | None = None,
+    plant: str = "chain",
 ) -> Run:
     """Run the daemon in lock-step against a fresh twin, a TARGET chunk every tick.
 
@@ -196,7 +197,7 @@ def closed_loop(
     if pipeline.lookahead >= chunk:
         raise ValueError(f"look-ahead {pipeline.lookahead} needs chunks longer than {chunk}")
     achieved = np.empty_like(p.targets)
-    with SimRig(cfg, params=twin_params(tail), seed=seed) as rig:
+    with SimRig(cfg, params=twin_params(tail, plant), seed=seed) as rig:
         daemon = Daemon(rig.cfg, rig.hardware, pipeline=pipeline)
         steps = LockStep(daemon, rig.twin.step)
         if feedback == "mocap":
@@ -234,18 +235,19 @@ def closed_loop(
 HELD_OUT_SEED = 20_261_216
 
 
-def twin_params(tail: str) -> TwinParams:
+def twin_params(tail: str, plant: str = "chain") -> PlantParams:
     """The default twin, the held-out one, or ``tail-SEED``: the tail that
-    `tailctl record --sim --tail SEED` records (a lab's one tail, fine-tuned on)."""
-    from tailctl.sim.params import Randomisation, TwinParams, randomised, seeded_tail
+    `tailctl record --sim --tail SEED` records (a lab's one tail, fine-tuned on), of the
+    ``plant`` family (`tailctl.sim.plant`: chain or continuum)."""
+    from tailctl.sim.plant import nominal, per_set, seeded
 
     if tail == "default":
-        return TwinParams()
+        return nominal(plant)
     if tail == "held-out":
-        return randomised(TwinParams(), np.random.default_rng(HELD_OUT_SEED), Randomisation())
+        return per_set(plant, np.random.default_rng(HELD_OUT_SEED))
     seed = tail.removeprefix("tail-")
     if tail.startswith("tail-") and seed.isdigit():
-        return seeded_tail(int(seed))
+        return seeded(plant, int(seed))
     raise ValueError(f"unknown tail {tail!r}: default, held-out or tail-SEED")
 
 
@@ -315,6 +317,7 @@ def run_suite(
     progress: Callable[[Run], None] | None = None,
     held_out: str = "held-out",
     noise_draws: int = 1,
+    plant: str = "chain",
 ) -> list[Run]:
     """FK-sim for every open-loop case on the default tail; closed loop for every item too
     when ``cfg`` is given (``--sim``), the feedback items on ``noise_draws`` noise draws.
@@ -342,6 +345,7 @@ def run_suite(
                     seed=item.noise,
                     feedback=item.feedback,
                     tail=item.tail,
+                    plant=plant,
                 )
             )
         for run in here:

@@ -111,9 +111,10 @@ def iterate(
     tail: str = "default",
     seed: int = 0,
     progress: Callable[[int, Run], None] | None = None,
+    plant: str = "chain",
 ) -> OracleResult:
     """``tuning.runs`` runs of ``case`` in the default mode with mocap feedback, learning the
-    aims from run to run; the figures of every run."""
+    aims from run to run; the figures of every run (on a tail of the ``plant`` family)."""
     tuning = tuning or OracleTuning()
     if tuning.runs < 1:
         raise ValueError(f"the oracle needs at least one run, got {tuning.runs}")
@@ -126,7 +127,15 @@ def iterate(
         assert isinstance(fb, ReplayedAims)
         fb.table = table
         run = closed_loop(
-            cfg, models, case, cfg.ppc.mode, feedback="mocap", tail=tail, seed=seed, tip_feedback=fb
+            cfg,
+            models,
+            case,
+            cfg.ppc.mode,
+            feedback="mocap",
+            tail=tail,
+            seed=seed,
+            tip_feedback=fb,
+            plant=plant,
         )
         result.nrmse_pct.append(float(run.row()["nrmse_pct"]))
         if progress is not None:

@@ -31,7 +31,8 @@ from tailctl.control.safety import Command
 from tailctl.daemon import Daemon, LockStep, Runtime, TickRecord, recording_header
 from tailctl.hal.rig import open_hardware
 from tailctl.learn.protocol import Schedule
-from tailctl.sim.params import Randomisation, TwinParams, randomised, seeded_tail
+from tailctl.sim.continuum_params import ContinuumParams
+from tailctl.sim.plant import PlantParams, nominal, per_set, seeded
 from tailctl.telemetry.recorder import Recorder, is_recording
 
 Progress = Callable[[int, int], None]
@@ -51,16 +52,18 @@ def twin_params(
     index: int,
     tail: int | None = None,
     overrides: dict[str, float | tuple[float, ...]] | None = None,
-) -> TwinParams:
+    plant: str = "chain",
+) -> PlantParams:
     """The twin of set ``index``: a fresh random tail per set, or with ``tail`` one random
     tail for every set (a held-out tail, as one lab records its one tail), then
-    ``overrides`` (TwinParams fields, e.g. a high ``hysteresis_scale``)."""
+    ``overrides`` (fields of the family's parameters, e.g. a high ``hysteresis_scale``).
+    ``plant`` picks the family (`tailctl.sim.plant`: chain or continuum)."""
     if tail is not None:
-        params = seeded_tail(tail)
+        params = seeded(plant, tail)
     elif randomise:
-        params = randomised(TwinParams(), np.random.default_rng([seed, index, 99]), Randomisation())
+        params = per_set(plant, np.random.default_rng([seed, index, 99]))
     else:
-        params = TwinParams()
+        params = nominal(plant)
     return dataclasses.replace(params, **(overrides or {}))
 
 
@@ -68,11 +71,12 @@ def record_set_sim(
     cfg: Config,
     schedule: Schedule,
     out: Path,
-    params: TwinParams,
+    params: PlantParams,
     seed: int,
     progress: Progress | None = None,
 ) -> Path:
-    """Record one set on the twin into ``out/set-NN`` (atomically, via ``.partial``)."""
+    """Record one set on the twin (either plant family) into ``out/set-NN`` (atomically,
+    via ``.partial``)."""
     final, partial = _partial(out, schedule.set_index)
     header = {
         "source": "twin",
@@ -84,6 +88,8 @@ def record_set_sim(
         "mocap_latency_s": params.mocap_latency_s,
         "twin_params": dataclasses.asdict(params),
     }
+    if isinstance(params, ContinuumParams):
+        header["plant"] = "continuum"
     from tailctl.sim.rig import SimRig  # the sim extra: only the twin needs it
 
     with SimRig(cfg, params=params, seed=seed) as rig:

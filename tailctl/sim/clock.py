@@ -11,7 +11,7 @@ from __future__ import annotations
 import threading
 import time
 
-from tailctl.sim.twin import TailTwin
+from tailctl.sim.plant import Plant
 
 MAX_CATCH_UP_S = 0.05
 
@@ -21,13 +21,13 @@ class WallClockRunner:
 
     ``lock`` is held while the twin steps: take it to read or save the twin's state
     consistently from another thread. ``tip_mm`` is the tip after the last burst, readable
-    without the lock by a reader on a deadline (the daemon's tick): `TailTwin.tip_mm` makes a
-    fresh array each time, and it is replaced, never written in place. If the machine falls
+    without the lock by a reader on a deadline (the daemon's tick): a plant's ``tip_mm`` makes
+    a fresh array each time, and it is replaced, never written in place. If the machine falls
     behind, the runner catches up in bursts of at most `MAX_CATCH_UP_S` and counts the time it
     was late in ``late_s``.
     """
 
-    def __init__(self, twin: TailTwin, chunk_s: float = 0.001, speed: float = 1.0) -> None:
+    def __init__(self, twin: Plant, chunk_s: float = 0.001, speed: float = 1.0) -> None:
         if chunk_s <= 0 or speed <= 0:
             raise ValueError("chunk_s and speed must be positive")
         self.twin = twin

@@ -20,7 +20,8 @@ from tailctl.control.valves import ValveController
 from tailctl.hal.valves import ValveState
 from tailctl.sim.analysis import enclosing_circle, peak_speed
 from tailctl.sim.base import MovingBase
-from tailctl.sim.params import CHAMBERS_PER_SEGMENT, N_CHANNELS, TwinParams
+from tailctl.sim.params import CHAMBERS_PER_SEGMENT, N_CHANNELS
+from tailctl.sim.plant import PlantParams
 from tailctl.sim.rig import SimRig
 
 TICK_S = 0.02
@@ -86,7 +87,11 @@ class StepResult:
 
 
 def step_response(
-    cfg: Config, channel: int, seconds: float = 4.0, params: TwinParams | None = None, seed: int = 0
+    cfg: Config,
+    channel: int,
+    seconds: float = 4.0,
+    params: PlantParams | None = None,
+    seed: int = 0,
 ) -> StepResult:
     """Open one channel's inflate valve and hold it open: pressure rise and tip response."""
     if not 0 <= channel < N_CHANNELS:
@@ -172,7 +177,7 @@ def workspace(
     cfg: Config,
     cycles: int = 60,
     cycle_s: float = 1.0,
-    params: TwinParams | None = None,
+    params: PlantParams | None = None,
     seed: int = 0,
 ) -> WorkspaceResult:
     """Random pressure cycles (paper §III.C): tip cloud, its circumscribed circle, speeds."""
@@ -231,7 +236,7 @@ def _sweep(
     amplitude_kpa: float,
     period_s: float,
     cycles: int,
-    params: TwinParams | None,
+    params: PlantParams | None,
     seed: int,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     pattern = _sweep_pattern(direction_rad)
@@ -261,7 +266,7 @@ def hysteresis(
     amplitude_kpa: float = 6.0,
     period_s: float = 8.0,
     cycles: int = 4,
-    params: TwinParams | None = None,
+    params: PlantParams | None = None,
     seed: int = 0,
 ) -> HysteresisResult:
     """Reciprocating sweeps along Y (horizontal) and Z (vertical); paper §IV.E rate."""
@@ -299,7 +304,7 @@ class BenchResult:
 def bench(
     cfg: Config,
     seconds: float = 20.0,
-    params: TwinParams | None = None,
+    params: PlantParams | None = None,
     seed: int = 0,
     base: MovingBase | None = None,
 ):
