@@ -294,11 +294,13 @@ def test_a_full_disk_ends_the_recording_not_the_daemon(tmp_path, capsys):
     rec = seen["recorder"]
     assert rec["state"] == "stopped" and rec["chunks"] == 3  # type: ignore[index]
     assert rec["error"] == "[Errno 28] No space left on device"  # type: ignore[index]
-    assert rec["dir"] == str(root) and rec["free_mb"] > 0  # type: ignore[index,operator]
+    assert rec["free_mb"] > 0 and rec["deleted"] == 0  # type: ignore[index,operator]
     stopped = [e for e in logs if e["event"] == "recorder.stopped"]
     assert len(stopped) == 1 and stopped[0]["path"] == str(root / "run")
     assert stopped[0]["log_level"] == "warning"
-    assert seen["cli"] == 0 and seen["view"]["recorder"] == rec  # type: ignore[index]
+    view = seen["view"]["recorder"]  # type: ignore[index]
+    assert view == {**rec, "dir": str(root), "max_mb": 0.0}  # type: ignore[dict-item]
+    assert seen["cli"] == 0
     line = f"recorder   STOPPED ([Errno 28] No space left on device) at {root / 'run'}; "
-    line += f"{rec['free_mb']} MB free on {root}, recordings "  # type: ignore[index]
+    line += f"disk {rec['free_mb']} MB free, recordings "  # type: ignore[index]
     assert line in capsys.readouterr().out

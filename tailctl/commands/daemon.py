@@ -163,11 +163,9 @@ def recorder_line(rec: dict[str, Any]) -> str:
     else:
         line = f"{state} {rec.get('path')}, {rec.get('chunks')} chunks"
     if "free_mb" in rec:
-        cap = rec.get("max_mb")
-        used = f"{rec.get('used_mb')} of {cap} MB" if cap else f"{rec.get('used_mb')} MB"
         line += (
-            f"; {rec.get('free_mb')} MB free on {rec.get('dir')}, recordings {used}"
-            f", {rec.get('deleted')} deleted"
+            f"; disk {rec.get('free_mb')} MB free, recordings {rec.get('used_mb')} MB, "
+            f"{rec.get('deleted')} deleted"
         )
     return line
 

@@ -221,7 +221,7 @@ class Runtime:
     def view_status(self) -> dict[str, Any]:
         """The live view's ``/tail/daemon`` message: the state and the recorder's disk."""
         sup = self.daemon.supervisor
-        recorder = None if self.recorder is None else recorder_status(self.recorder)
+        recorder = None if self.recorder is None else recorder_status(self.recorder, full=True)
         return {"state": sup.state.name, "reason": sup.reason, "recorder": recorder}
 
     def _feedback_status(self) -> dict[str, Any]:
@@ -320,9 +320,11 @@ class Runtime:
         self.viz = server
 
 
-def recorder_status(recorder: Recorder) -> dict[str, Any]:
+def recorder_status(recorder: Recorder, full: bool = False) -> dict[str, Any]:
     """The recorder's state and its disk, from what the writer thread last measured (no I/O
-    here: this runs on the asyncio thread for STATUS and on the live view's flush)."""
+    here: this runs on the asyncio thread for STATUS and on the live view's flush). ``full``
+    adds the folder and the cap: the live view has room, a STATUS reply (one datagram, near
+    its 1472 bytes on a busy daemon) has not."""
     out: dict[str, Any] = {
         "state": recorder.state,
         "path": str(recorder.path),
@@ -332,11 +334,12 @@ def recorder_status(recorder: Recorder) -> dict[str, Any]:
     disk = recorder.disk
     if disk is not None:
         free = disk.free_bytes
-        out["dir"] = str(disk.root)
         out["free_mb"] = None if free is None else round(free / MB, 1)
         out["used_mb"] = round(disk.used_bytes / MB, 1)
-        out["max_mb"] = round(disk.policy.max_bytes / MB, 1) if disk.retain else None
         out["deleted"] = disk.deleted
+        if full:
+            out["dir"] = str(disk.root)
+            out["max_mb"] = round(disk.policy.max_bytes / MB, 1) if disk.retain else None
     return out
 
 

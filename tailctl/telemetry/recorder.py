@@ -308,10 +308,9 @@ class Recorder:
         if ticks:
             t0, t1 = float(ticks["t"][0]), float(ticks["t"][-1])
             self._segment_t = t0 if self._segment_t is None else self._segment_t
-            size = self._sink_bytes()
             limit = None if self.disk is None else self.disk.segment_bytes
             due = self.segment_s > 0 and t1 - self._segment_t >= self.segment_s
-            if due or (limit is not None and size >= limit):
+            if due or (limit is not None and self._sink_bytes() >= limit):
                 self._rotate(t1)
         if self.disk is not None:
             problem = self.disk.after_chunk(self.path, self._sink_bytes())
