@@ -32,6 +32,11 @@ Public API (others code against these names)::
 draws a sibling tail for domain randomisation (conductance, volume, stiffness, hysteresis,
 dead time, supply pressure). Faults for HIL tests: ``plumbing`` (valve pair/sensor k piped to
 chamber channel plumbing[k]) and ``leak_factor`` (per-chamber leak multiplier).
+
+A second family, unlike the chain, sits behind the same buses: ``SimRig(cfg,
+params=ContinuumParams())`` or ``continuum_tail(seed)`` gives a `ContinuumTail`
+(constant-curvature segments, underdamped, Bouc–Wen hysteresis; `tailctl.sim.continuum`,
+docs/plants.md). Both are a `tailctl.sim.plant.Plant`; ``--plant`` picks one on the verbs.
 """
 
 from __future__ import annotations
@@ -41,7 +46,10 @@ from typing import Any
 
 # Loaded on first use, so `import tailctl.sim.params` needs neither mujoco nor numba.
 _EXPORTS = {
+    "ContinuumParams": "tailctl.sim.continuum_params",
+    "ContinuumTail": "tailctl.sim.continuum",
     "MovingBase": "tailctl.sim.base",
+    "Plant": "tailctl.sim.plant",
     "Randomisation": "tailctl.sim.params",
     "SimRig": "tailctl.sim.rig",
     "TailTwin": "tailctl.sim.twin",

@@ -45,17 +45,21 @@ class ContinuumParams:
     ring_rotation_deg: tuple[float, float] = (0.0, 0.0)
     # --- bending (per segment, on its two bending angles): k puts the first mode at ≈ 3.5 Hz
     # with the masses above (a soft silicone tail; the gravity sag that goes with a few Hz is
-    # g/ω² ≈ 2 cm), and c leaves it lightly damped (ζ ≈ 0.08: ~75 % overshoot of a fast
-    # moment step, ringing for about a second).
+    # ≈ g/ω², here 30 mm at the tip), and c leaves it lightly damped (ζ ≈ 0.12, the second
+    # mode, ≈ 16 Hz, at 0.47): ≈ 80 % overshoot after a 60 ms inflate pulse, ringing for
+    # about a second.
     bending_stiffness_nm_rad: tuple[float, float] = (1.1, 0.45)
     bending_damping_nms_rad: tuple[float, float] = (0.012, 0.004)
     # Pressurised walls stiffen: k·(1 + stiffening · mean positive gauge / 100 kPa).
     pressure_stiffening: float = 0.3
-    # Rotary inertia of the lumped discs, per bending angle (≈ 4 discs · m r²/4).
+    # Rotary inertia of the lumped discs, per bending angle (≈ 4 discs · m r²/4): keeps the
+    # mass matrix well conditioned when the tail is straight.
     disc_inertia_kgm2: float = 2e-5
     discs_per_segment: int = 4
     # --- chambers: one per channel running the whole segment (not three per channel, as on
-    # the chain), smaller and with compliant walls: fills in ≈ 0.3 s instead of ≈ 1 s.
+    # the chain), smaller and with compliant walls: ambient to supply (t90) in ≈ 0.8 s, the
+    # chain's ≈ 1.5 s. The area is the effective end-cap area of a 72° ring sector; with it
+    # random paper-protocol pressures span ≈ ±100 mm of tip, as on the chain.
     chamber_area_m2: float = 4.5e-4
     chamber_volume_m3: float = 28e-6
     tube_volume_m3: float = 6e-6
@@ -86,14 +90,15 @@ class ContinuumParams:
     # Per valve (inflate 0–9, deflate 10–19): this plant's valves are slower than the chain's.
     valve_open_delay_s: tuple[float, ...] = (0.008,) * N_VALVES
     valve_close_delay_s: tuple[float, ...] = (0.006,) * N_VALVES
-    # Leak to ambient per channel: a tight chamber loses ~0.1 kPa/s at +50 kPa; a leaking
-    # one (×80, as the chain's leak fault) a few kPa/s.
+    # Leak to ambient per channel: a shut chamber at ≈ +25 kPa loses ≈ 0.2 kPa/s, a leaking
+    # one (×80, `ContinuumSpread.leak_factor`) ≈ 3 kPa/s: the daemon must keep topping it up.
     leak_conductance_m3_spa: tuple[float, ...] = (2e-13,) * N_CHANNELS
     # --- motion capture, as the chain's camera
     mocap_rate_hz: float = 120.0
     mocap_noise_mm: float = 0.2
     mocap_latency_s: float = 0.010
-    # --- integration: semi-implicit Euler; ω·dt ≈ 0.1 at the second mode.
+    # --- integration: semi-implicit Euler; ω·dt ≈ 0.1 at the second mode, and valve dead
+    # times resolved to 1 ms as on the chain.
     timestep_s: float = 0.001
 
     def __post_init__(self) -> None:
@@ -131,15 +136,15 @@ class ContinuumSpread:
     """How much one tail differs from the nominal one (relative, uniform in ±spread)."""
 
     ring_rotation_deg: float = 36.0  # absolute; ±36° covers every ring offset modulo 72°
-    stiffness: float = 0.2
-    damping: float = 0.3
-    gain: float = 0.2
-    flow: float = 0.2
-    conductance: float = 0.2
-    dead_time: float = 0.5
-    hysteresis_z0: float = 0.3
-    leaking_probability: float = 0.5
-    leak_factor: float = 80.0
+    stiffness: float = 0.2  # cast silicone: wall thickness and cure vary by this much
+    damping: float = 0.3  # damping is the least repeatable property of an elastomer
+    gain: float = 0.2  # per channel: chambers cast and glued by hand
+    flow: float = 0.2  # per valve: fittings, tube lengths, valve-to-valve scatter
+    conductance: float = 0.2  # all valves together: another valve model or supply line
+    dead_time: float = 0.5  # per valve: solenoid valves' dead times scatter widely
+    hysteresis_z0: float = 0.3  # the elastomer's friction, per tail
+    leaking_probability: float = 0.5  # half the tails have two leaking channels
+    leak_factor: float = 80.0  # a cracked fitting: a few kPa/s, as the chain's leak fault
 
 
 def randomised_continuum(
