@@ -79,7 +79,7 @@ def test_foxglove_client_gets_channels_and_pressures_at_50_hz(
             advert = client.recv_json()
             assert advert["op"] == "advertise"
             channels = {c["topic"]: c for c in advert["channels"]}
-            assert set(channels) == TOPICS
+            assert set(channels) == TOPICS | {"/tail/daemon"}  # the recorded ones + status
             for c in channels.values():
                 assert (c["encoding"], c["schemaEncoding"]) == ("json", "jsonschema")
                 assert json.loads(c["schema"])["type"] == "object"
