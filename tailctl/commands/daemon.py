@@ -38,7 +38,7 @@ from tailctl.telemetry.retention import DiskGuard, Policy
 # ------------------------------------------------------------------------------ run
 
 
-def _recorder(cfg: Config, record: str | None) -> Recorder | None:
+def open_recorder(cfg: Config, record: str | None) -> Recorder | None:
     """The run's recorder, after retention and the free-space margin (ConfigError: one line).
 
     ``--record DIR`` is the person's own folder: its free space is watched, nothing is deleted
@@ -81,7 +81,7 @@ def _run(args: argparse.Namespace) -> int:
             hardware = open_hardware(cfg)
         try:
             pipeline, why_not = pipeline_or_reason(cfg)
-            recorder = _recorder(cfg, args.record)
+            recorder = open_recorder(cfg, args.record)
             runtime = Runtime(
                 cfg,
                 hardware,

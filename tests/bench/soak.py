@@ -11,7 +11,9 @@ models, and at the same time:
 * a second sender fuzzes the port with malformed, mis-sized, non-finite, out-of-range and
   outbound-kind datagrams (never a valid command: it must all be dropped and counted);
 * a telemetry subscriber keeps its lease and counts frames;
-* the recorder writes every tick to a temporary folder.
+* the recorder writes every tick as the service's does (`recorder.enabled` into a temporary
+  ``recorder.dir``: retention, the free-space guard and a new segment every
+  ``recorder.segment_min``), and the soak reads every segment back.
 
 The mock chips keep a timestamped history of every transfer for tests to assert on (about
 1 kB a tick, 3.6 MB a minute); the soak empties those histories every few seconds, so the
@@ -48,9 +50,10 @@ from typing import Any
 import numpy as np
 
 from tailctl.bench.loop import start_viz_client
+from tailctl.commands.daemon import open_recorder
 from tailctl.config import load, with_backend
 from tailctl.control.safety import Command, State, Transition
-from tailctl.daemon import Runtime, TickRecord, recording_header
+from tailctl.daemon import Runtime, TickRecord
 from tailctl.hal.rig import MockBuses
 from tailctl.net.client import TailClient
 from tailctl.net.protocol import HEADER, MAGIC, Kind, encode_command, encode_samples
@@ -58,7 +61,7 @@ from tailctl.ppc import trajectories
 from tailctl.ppc.pipeline import pipeline_from_config
 from tailctl.sim import SimRig, WallClockRunner
 from tailctl.telemetry import logs
-from tailctl.telemetry.recorder import Recorder, read_recording
+from tailctl.telemetry.recorder import is_recording, read_recording
 from tailctl.telemetry.recording_mcap import McapSink
 from tailctl.telemetry.sdnotify import Notifier
 
@@ -265,6 +268,7 @@ def soak(minutes: float, seed: int, out: Path, warmup_min: float, trace: bool) -
         cfg,
         net=dataclasses.replace(cfg.net, bind="127.0.0.1", port=0),
         viz=dataclasses.replace(cfg.viz, enabled=True, bind="127.0.0.1", port=0),
+        recorder=dataclasses.replace(cfg.recorder, enabled=True, dir=str(out)),
     )
     seconds = minutes * 60.0
     warmup_s = min(warmup_min * 60.0, seconds / 2)
@@ -276,9 +280,8 @@ def soak(minutes: float, seed: int, out: Path, warmup_min: float, trace: bool) -
     rig = SimRig(cfg, seed=seed)
     rig.buses.i2c.faults.nack_every = 100
     probe.wrap(rig.twin, "step", "twin step (test rig)", min_s=0.002)
-    recorder = Recorder(
-        out, recording_header(rig.cfg), chunk_s=cfg.recorder.chunk_s, rate_hz=cfg.control.rate_hz
-    )
+    recorder = open_recorder(rig.cfg, None)
+    assert recorder is not None
     probe.wrap(McapSink, "write", "recorder chunk write")  # every segment's
     runtime = SoakRuntime(
         rig.cfg,
@@ -428,9 +431,9 @@ def soak(minutes: float, seed: int, out: Path, warmup_min: float, trace: bool) -
         runner.stop()
         probe.stop()
     figures["gc"]["unreachable_at_exit"] = gc.collect()
-    rec = read_recording(out)
-    ticks = rec.ticks["tick"]
-    t = rec.ticks["t"]
+    segments = [read_recording(path) for path in sorted(out.iterdir()) if is_recording(path)]
+    ticks = np.concatenate([rec.ticks["tick"] for rec in segments])
+    t = np.concatenate([rec.ticks["t"] for rec in segments])
     expected = figures["ticks"]
     missing = expected - len(ticks)
     figures["recording"] = {
@@ -440,7 +443,8 @@ def soak(minutes: float, seed: int, out: Path, warmup_min: float, trace: bool) -
         "missing_s": round(missing / cfg.control.rate_hz, 3),
         "tick_numbers_contiguous": bool(np.all(np.diff(ticks) == 1)),
         "span_s": round(float(t[-1] - t[0]), 2) if len(t) else 0.0,
-        "mocap_rows": len(rec.mocap["t"]),
+        "mocap_rows": sum(len(rec.mocap["t"]) for rec in segments),
+        "segments": len(segments),
         "error": None if recorder.error is None else str(recorder.error),
     }
     figures["exit_code"] = code
@@ -451,7 +455,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--minutes", type=float, default=30.0)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, help="recording folder (new; default: a temp dir)")
+    parser.add_argument("--out", type=Path, help="recorder.dir (new; default: a temp dir)")
     parser.add_argument(
         "--warmup-min", type=float, default=10.0, help="minutes before the RSS slope starts"
     )
@@ -462,7 +466,7 @@ def main() -> int:
     args = parser.parse_args()
     logs.configure("warning", "json")
     with tempfile.TemporaryDirectory(prefix="tailctl-soak-") as tmp:
-        out = args.out or Path(tmp) / "recording"
+        out = args.out or Path(tmp) / "recordings"
         figures = soak(args.minutes, args.seed, out, args.warmup_min, args.tracemalloc)
     logs.flush()
     if args.json:
