@@ -112,6 +112,16 @@ def test_an_open_daemon_on_every_address_exits_1_with_the_key_to_set(tmp_path, c
     assert capsys.readouterr().err == REFUSAL
 
 
+def test_config_check_refuses_an_open_config_as_the_daemon_would(tmp_path, capsys):
+    """The unit's ExecStartPre is `config check`: the refusal is in the journal before start."""
+    path = tmp_path / "open.yaml"
+    path.write_text("net: {bind: 0.0.0.0, port: 0}\n")
+    assert main(["config", "check", str(path)]) == 1
+    assert capsys.readouterr().err == REFUSAL
+    path.write_text("net: {bind: 0.0.0.0, port: 0, insecure: true}\n")
+    assert main(["config", "check", str(path)]) == 0
+
+
 class Service:
     """`tailctl run --mock` on the installed config (only ``net.port`` 0: a free port)."""
 

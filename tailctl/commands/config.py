@@ -19,7 +19,9 @@ from typing import Any
 import yaml
 
 from tailctl.cli import EXIT_OK, UsageError, config_from_args
-from tailctl.config import Config, dump, load, to_dict
+from tailctl.config import Config, ConfigError, dump, load, to_dict
+from tailctl.net.keyfile import load_key
+from tailctl.net.server import exposure_problem
 
 #: The command that regenerates the reference, quoted in its header.
 REGENERATE = "tailctl config reference --out docs/configuration.md"
@@ -336,7 +338,11 @@ def _check(args: argparse.Namespace) -> int:
     path = args.file or args.config
     if path is None:
         raise UsageError("config check needs FILE (or -c FILE)")
-    load(path)
+    cfg = load(path)
+    # What the daemon would refuse at start, refused here too: the unit's ExecStartPre runs this.
+    problem = exposure_problem(cfg.net, load_key(cfg))
+    if problem is not None:
+        raise ConfigError("net.key_file", problem)
     print(f"{path}: ok")
     return EXIT_OK
 
