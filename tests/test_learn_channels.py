@@ -30,18 +30,22 @@ def _arm_csv(path: Path, seed: int, seconds: float = 40.0, rate_hz: float = 12.0
     path.write_text("\n".join(rows) + "\n")
 
 
-@pytest.fixture(scope="module")
-def arm_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    d = tmp_path_factory.mktemp("arm")
+def arm_dataset(d: Path, seeds: range, seconds: float = 40.0) -> Path:
+    """One 12 Hz CSV run per seed in ``d`` → ``d/data.npz`` (the last run for test)."""
     files = []
-    for k in range(4):
-        _arm_csv(d / f"run{k}.csv", k)
+    for k in seeds:
+        _arm_csv(d / f"run{k}.csv", k, seconds)
         files.append(str(d / f"run{k}.csv"))
     out = d / "data.npz"
     args = ["dataset", "build", "--csv", *files, "--out", str(out), "--test-sets", "1"]
     args += ["--time-col", "t", "--pressure-cols", "a,b,c", "--tip-cols", "x,y"]
     assert main(args) == 0
     return out
+
+
+@pytest.fixture(scope="module")
+def arm_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return arm_dataset(tmp_path_factory.mktemp("arm"), range(4))
 
 
 def test_three_channel_fk_trains_exports_and_loads(arm_data, tmp_path, capsys):

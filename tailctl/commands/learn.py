@@ -229,6 +229,7 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
         patience=args.patience,
         max_seconds=args.max_seconds,
         seed=args.seed,
+        **({"ticks": args.ticks} if args.ticks else {}),
     )
 
 
@@ -254,6 +255,7 @@ TRAIN_OPTIONS = (
     ("--max-epochs", "max_epochs"),
     ("--patience", "patience"),
     ("--max-seconds", "max_seconds"),
+    ("--ticks", "ticks"),
     ("--hidden", "hidden"),
     ("--fc1", "fc1"),
     ("--trajectories", "trajectories"),
@@ -435,7 +437,18 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--max-epochs", type=int, default=200)
     tr.add_argument("--patience", type=int, default=30, help="early-stopping patience")
-    tr.add_argument("--max-seconds", type=float, default=120.0, help="time budget per net")
+    tr.add_argument(
+        "--max-seconds",
+        type=float,
+        help="time cap per net (default: 120 s for a net on the paper's schedule, none for "
+        "one on the auto schedule, which plans its epochs from the data)",
+    )
+    tr.add_argument(
+        "--ticks",
+        type=float,
+        help="auto schedule: training ticks each net sees over its run (default 2e6; epochs "
+        "= ticks / the training sets' ticks, at least 12)",
+    )
     tr.add_argument("--hidden", type=int, help="override Table I hidden units (all nets)")
     tr.add_argument("--fc1", type=int, help="override Table I FC1 size (all nets)")
     tr.add_argument("--trajectories", type=int, default=200, help="P-comp trajectories")

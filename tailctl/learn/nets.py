@@ -44,6 +44,9 @@ class NetSpec:
     # IK family: weight of the pressure error along the directions the tip does not show
     # (`tailctl.learn.observable`); 1 = plain mean squared error.
     unseen_weight: float = 1.0
+    # "plateau": Table I's rate ``lr``, halved on plateaus, a clock; "auto": the rate found by a
+    # range test (``lr`` its ceiling), epochs from the data, a cosine (`tailctl.learn.schedule`)
+    schedule: str = "plateau"
 
 
 #: IK rate measured on the twin: Table I's 0.015 left the IK LSTM in a state whose pressures
@@ -64,27 +67,32 @@ TABLE_I = {
 #: 1.6 (≈ 1–16 kPa on the twin), so tails with narrow or wide hysteresis bands are covered.
 PLAY_STD = (0.1, 0.2, 0.4, 0.8, 1.6)
 
-#: The default (measured best, issues 11 and 12; docs/models.md). The estimator, the FK
-#: the task-space feedback looks through: the play front end feeding both a linear path (a
-#: 32-tick FIR on pressures and play outputs: a linear Prandtl–Ishlinskii model with
-#: dynamics, started at its ridge solution) and a narrow LSTM (64/64) that learns what is
-#: left, Adam 0.003, no dropout. Measured on held-out tails with hysteresis ×2.2 and ×2.5,
-#: as test RMSE over the FIR's (Y/Z): Table I's LSTM 0.83/0.77, with the play front end
-#: 0.66–0.73, with the linear path too 0.16–0.18. The chain's FK keeps Table I: P-comp is
-#: trained on its errors, and in closed loop the pair tracked better than with the play FK
-#: in the chain. The IK family and P-comp keep Table I's sizes: neither the front end nor
-#: the linear path moved IK off its FIR. What moved the IK family is its loss: a 2-D tip
-#: shows two of the 10 pressure directions, and weighting the error along the other eight by
-#: `UNSEEN_WEIGHT` took the tip error of the IK's pressures through the FK from 6.5 to 3.6 mm
-#: on the paper's 18 twin sets, its pressure RMSE staying at the floor (docs/models.md).
+#: The FK and the estimator of the default recipe (issues 11, 12 and 25; docs/training.md):
+#: the play front end feeding both a linear path (a 32-tick FIR on pressures and play
+#: outputs: a linear Prandtl–Ishlinskii model with dynamics, started at its ridge solution,
+#: so the net starts as a FIR and keeps that start unless it validates better) and a narrow
+#: LSTM (64/64, no dropout) that learns the residual, on the auto schedule (the rate found
+#: below a ceiling of 0.01, the epochs planned from the data). Measured on continuum tail 3:
+#: Table I's FK on Table I's schedule validated at 0.025 against the FIR start's 0.034,
+#: Table I's sizes with the linear path and the auto schedule at 0.026 (it overfits: train
+#: 0.016), this net at 0.012 by its 5th epoch. Earlier, on twin tails with hysteresis ×2.2
+#: and ×2.5, as test RMSE over the FIR's (Y/Z): Table I's LSTM 0.83/0.77, with the play
+#: front end 0.66–0.73, with the linear path too 0.16–0.18. The IK family and P-comp keep
+#: Table I's sizes and schedule: neither the front end nor the linear path moved IK off its
+#: FIR. What moved the IK family is its loss: a 2-D tip shows two of the 10 pressure
+#: directions, and weighting the error along the other eight by `UNSEEN_WEIGHT` took the tip
+#: error of the IK's pressures through the FK from 6.5 to 3.6 mm on the paper's 18 twin
+#: sets, its pressure RMSE staying at the floor (docs/models.md).
 UNSEEN_WEIGHT = 0.1
+RESIDUAL = NetSpec(64, 64, 0.01, dropout=0.0, play=PLAY_STD, taps=32, schedule="auto")
 DEFAULT = {
     **TABLE_I,
     **{
         name: dataclasses.replace(TABLE_I[name], unseen_weight=UNSEEN_WEIGHT)
         for name in ("ik", "ikp", "ik_gru")
     },
-    "estimator": NetSpec(64, 64, 0.003, dropout=0.0, play=PLAY_STD, taps=32),
+    "fk": RESIDUAL,
+    "estimator": RESIDUAL,
 }
 
 #: Named configurations for ``tailctl train --config``.

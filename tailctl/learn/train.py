@@ -4,21 +4,25 @@ Truncated back-propagation through time with the state carried: every training s
 into streams (at a random offset each epoch) that start from the zero state, as the daemon's
 nets do after a reset; a batch of streams is walked in short windows, the state detached but
 carried from one window to the next. Validation and test run each held-out sequence whole
-from the zero state, i.e. exactly the streaming computation. Adam with the paper's initial
-rate (Table I), gradient clipping, the rate halved on a plateau, early stopping on the
-validation loss with the best weights kept.
+from the zero state, i.e. exactly the streaming computation. Adam with gradient clipping and
+early stopping on the validation loss, the best weights kept. Two schedules
+(``NetSpec.schedule``): ``plateau``, the paper's (Table I's rate, halved on a plateau, a
+clock); ``auto`` (`tailctl.learn.schedule`), the rate found by a range test, the epochs
+planned from the data, a warm-up and a cosine decay, and a validation spike (above `SPIKE` ×
+the best) puts the best weights back and halves the rate.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
+from tailctl.learn import schedule
 from tailctl.learn.nets import SeqNet
 
 Pair = tuple[np.ndarray, np.ndarray]
@@ -26,6 +30,11 @@ Log = Callable[[str], None]
 LINEAR_LR_FACTOR = 0.01
 #: Ridge penalties the linear path's start is chosen from, on validation.
 RIDGE_ALPHAS = (1e-3, 1e-2, 0.1, 1.0, 10.0)
+#: A validation loss above this many times the best is a spike (issue 25's criterion).
+SPIKE = 3.0
+#: The paper schedule's clock, when none is given (the ``auto`` schedule plans epochs instead
+#: and is stopped by a clock only when one is given).
+PLATEAU_SECONDS = 120.0
 
 
 @dataclass(frozen=True)
@@ -40,9 +49,10 @@ class TrainConfig:
     window_ticks: int = 50
     batch: int = 16
     clip: float = 1.0
-    max_seconds: float = 240.0
+    max_seconds: float | None = None  # None: PLATEAU_SECONDS for ``plateau``, none for ``auto``
     seed: int = 0
-    lr: float | None = None  # None: the net's Table I rate
+    lr: float | None = None  # None: the net's rate (``auto``: found, the net's is the ceiling)
+    ticks: float = schedule.TICKS_BUDGET  # ``auto``: training ticks seen over the run
     input_noise: float = 0.0  # std of Gaussian noise on the normalised inputs in training
     # Fine-tuning: the net as given is the first candidate (training must beat it on
     # validation to replace it), and its linear path is not refitted.
@@ -58,6 +68,9 @@ class History:
     val: list[float] = field(default_factory=list)
     train: list[float] = field(default_factory=list)
     stopped: str = ""
+    lr: float = 0.0  # the peak rate trained at
+    planned_epochs: int = 0
+    spikes: int = 0  # validation spikes rolled back
 
 
 def _streams(seqs: Sequence[Pair], length: int, rng: np.random.Generator) -> Pair:
@@ -136,14 +149,18 @@ def fit(
 
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
+    auto = net.spec.schedule == "auto"
     lr = cfg.lr or net.spec.lr
     linear = list(net.linear.parameters()) if net.linear is not None else []
     rest = [p for p in net.parameters() if all(p is not q for q in linear)]
-    # The linear path starts at its ridge solution; at the cell's rate its 10³ weights
-    # would leave it in a few steps (measured: validation 0.02 → 0.6 after one epoch).
-    groups = [{"params": rest}, {"params": linear, "lr": lr * LINEAR_LR_FACTOR}]
-    opt = torch.optim.Adam([g for g in groups if g["params"]], lr=lr)
-    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=cfg.lr_patience)
+
+    def adam(rate: float) -> torch.optim.Adam:
+        # The linear path starts at its ridge solution; at the cell's rate its 10³ weights
+        # would leave it in a few steps (measured: validation 0.02 → 0.6 after one epoch).
+        groups = [{"params": rest}, {"params": linear, "lr": rate * LINEAR_LR_FACTOR}]
+        return torch.optim.Adam([g for g in groups if g["params"]], lr=rate)
+
+    opt = adam(lr)
     hist = History()
     if net.linear is not None and not cfg.keep_start:
         # The ridge start's penalty is chosen on validation (measured: on 2 sets of one tail
@@ -183,18 +200,119 @@ def fit(
     # Each row carries the play state it starts from, so a stream cut anywhere inherits the
     # hysteresis its set's history built (the cell state still starts at zero).
     rows = [(np.concatenate([x, net.play_history(x)], axis=1), y) for x, y in train]
-    for epoch in range(1, cfg.max_epochs + 1):
+
+    def step(loss: torch.Tensor) -> None:
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.clip)
+        opt.step()
+
+    def epoch_losses() -> _Windows:
         net.train()
-        xs, ys = _streams(rows, cfg.stream_ticks, rng)
-        order = rng.permutation(len(xs))
+        return _Windows(net, *_streams(rows, cfg.stream_ticks, rng), cfg, rng, weight)
+
+    epochs, patience, max_seconds = cfg.max_epochs, cfg.patience, cfg.max_seconds
+    if auto:
+        epochs = schedule.planned_epochs(sum(len(x) for x, _ in train), cfg.max_epochs, cfg.ticks)
+        # A quarter of the plan without a better validation: the cosine is not going to help.
+        patience = min(cfg.patience, max(8, epochs // 4))
+        if cfg.lr is None:
+            lr, _ = schedule.find_lr(net, opt, epoch_losses(), step, net.spec.lr)
+        log(
+            f"{label} schedule: {epochs} epochs planned ({cfg.ticks:.3g} training ticks seen), "
+            f"peak lr {lr:.3g}" + ("" if cfg.lr else f" (range test, ceiling {net.spec.lr:g})")
+        )
+    elif max_seconds is None:
+        max_seconds = PLATEAU_SECONDS
+    hist.lr, hist.planned_epochs = lr, epochs
+    peak = lr
+    opt = adam(lr)
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=cfg.lr_patience)
+    scale = [g["lr"] / lr for g in opt.param_groups]
+    for epoch in range(1, epochs + 1):
         losses = []
-        for b in range(0, len(order), cfg.batch):
-            idx = order[b : b + cfg.batch]
-            xp = _tensor(xs[idx])
+        batches = epoch_losses()
+        for k, loss in enumerate(batches):
+            if auto:  # per step, so the warm-up is smooth within the first epochs
+                f = schedule.rate_factor(epoch - 1 + k / max(len(batches), 1), epochs)
+                for g, sc in zip(opt.param_groups, scale, strict=True):
+                    g["lr"] = peak * f * sc
+            step(loss)
+            losses.append(loss.item())
+        val_mse = score(val, val_from)
+        if not auto:
+            sched.step(val_mse)
+        hist.epochs = epoch
+        hist.train.append(float(np.mean(losses)) if losses else math.nan)
+        hist.val.append(val_mse)
+        elapsed = time.monotonic() - t_start
+        mark = ""
+        if val_mse < hist.best_val:
+            hist.best_val, hist.best_epoch = val_mse, epoch
+            best_state = {k: v.clone() for k, v in net.state_dict().items()}
+            mark = " *"
+        elif auto and not val_mse <= SPIKE * hist.best_val:
+            # Diverging: back to the best weights, fresh moments, half the rate.
+            net.load_state_dict(best_state)
+            peak *= 0.5
+            opt = adam(peak)
+            sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
+                opt, factor=0.5, patience=cfg.lr_patience
+            )
+            hist.spikes += 1
+            mark = f"  spike (> {SPIKE:g} x best): epoch {hist.best_epoch}'s weights, lr x 0.5"
+        log(
+            f"{label} epoch {epoch:3d}  train {hist.train[-1]:.4f}  val {val_mse:.4f}  "
+            f"lr {opt.param_groups[0]['lr']:.4g}  {elapsed:5.1f} s{mark}"
+        )
+        if epoch - hist.best_epoch >= patience:
+            hist.stopped = f"early stop: no better validation for {patience} epochs"
+            break
+        if max_seconds is not None and elapsed > max_seconds:
+            hist.stopped = f"time budget {max_seconds:.0f} s reached"
+            break
+    else:
+        hist.stopped = f"{epochs} epochs" + (" (planned)" if auto else " (max)")
+    net.load_state_dict(best_state)
+    net.eval()
+    hist.seconds = time.monotonic() - t_start
+    log(
+        f"{label} done: best val {hist.best_val:.4f} at epoch {hist.best_epoch} "
+        f"({hist.stopped}, {hist.seconds:.1f} s)"
+    )
+    return hist
+
+
+class _Windows:
+    """The training windows of one epoch as losses, one per optimiser step, with their count
+    (for the schedule's progress within the epoch)."""
+
+    def __init__(
+        self,
+        net: SeqNet,
+        xs: np.ndarray,
+        ys: np.ndarray,
+        cfg: TrainConfig,
+        rng: np.random.Generator,
+        weight: torch.Tensor | None,
+    ) -> None:
+        self.net, self.xs, self.ys, self.cfg, self.weight = net, xs, ys, cfg, weight
+        self.order = rng.permutation(len(xs))
+        per_stream = max(xs.shape[1] - net.warmup, 1)
+        self.count = math.ceil(len(xs) / cfg.batch) * math.ceil(per_stream / cfg.window_ticks)
+
+    def __len__(self) -> int:
+        return self.count
+
+    def __iter__(self) -> Iterator[torch.Tensor]:
+        net, cfg = self.net, self.cfg
+        for b in range(0, len(self.order), cfg.batch):
+            idx = self.order[b : b + cfg.batch]
+            xp = _tensor(self.xs[idx])
             xb = net.normalise_x(xp[..., : net.n_in])
             if cfg.input_noise:
                 xb = xb + cfg.input_noise * torch.randn_like(xb)
-            yb = net.normalise_y(_tensor(ys[idx]))
+            yb = net.normalise_y(_tensor(self.ys[idx]))
             state = net.start_state(xp[:, 0, net.n_in :])
             for w in range(0, xb.shape[1], cfg.window_ticks):
                 pred, state = net.forward_normalised(xb[:, w : w + cfg.window_ticks], state)
@@ -204,42 +322,6 @@ def fit(
                 if skip >= pred.shape[1]:
                     continue
                 err = pred[:, skip:] - yb[:, w + skip : w + cfg.window_ticks]
-                if weight is not None:
-                    err = err @ weight
-                loss = torch.mean(err**2)
-                opt.zero_grad()
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.clip)
-                opt.step()
-                losses.append(loss.item())
-        val_mse = score(val, val_from)
-        sched.step(val_mse)
-        hist.epochs = epoch
-        hist.train.append(float(np.mean(losses)))
-        hist.val.append(val_mse)
-        elapsed = time.monotonic() - t_start
-        mark = ""
-        if val_mse < hist.best_val:
-            hist.best_val, hist.best_epoch = val_mse, epoch
-            best_state = {k: v.clone() for k, v in net.state_dict().items()}
-            mark = " *"
-        log(
-            f"{label} epoch {epoch:3d}  train {hist.train[-1]:.4f}  val {val_mse:.4f}  "
-            f"lr {opt.param_groups[0]['lr']:.4g}  {elapsed:5.1f} s{mark}"
-        )
-        if epoch - hist.best_epoch >= cfg.patience:
-            hist.stopped = f"early stop: no better validation for {cfg.patience} epochs"
-            break
-        if elapsed > cfg.max_seconds:
-            hist.stopped = f"time budget {cfg.max_seconds:.0f} s reached"
-            break
-    else:
-        hist.stopped = f"max epochs {cfg.max_epochs}"
-    net.load_state_dict(best_state)
-    net.eval()
-    hist.seconds = time.monotonic() - t_start
-    log(
-        f"{label} done: best val {hist.best_val:.4f} at epoch {hist.best_epoch} "
-        f"({hist.stopped}, {hist.seconds:.1f} s)"
-    )
-    return hist
+                if self.weight is not None:
+                    err = err @ self.weight
+                yield torch.mean(err**2)

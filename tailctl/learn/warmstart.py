@@ -19,7 +19,7 @@ import torch
 from onnx import numpy_helper
 
 from tailctl.learn.export import run_stream
-from tailctl.learn.nets import DEFAULT, TABLE_I, NetSpec, SeqNet
+from tailctl.learn.nets import TABLE_I, NetSpec, SeqNet
 from tailctl.learn.pipeline import load_checkpoint
 from tailctl.ppc.lean import PlainLayers, plain_layers
 from tailctl.ppc.metadata import MetadataError
@@ -29,6 +29,9 @@ from tailctl.ppc.models import LoadedNet, ModelError, load_net
 TORCH_GATES = {"LSTM": (0, 2, 3, 1), "GRU": (1, 0, 2)}
 #: Agreement asked of the read-back net with the ONNX session, in output std.
 MATCH_STD = 1e-3
+#: The rate a net with a front end is fine-tuned from (times `FINE_TUNE_LR`): the estimator
+#: recipe's rate when 3-set fine-tuning was measured (docs/results.md).
+FRONT_END_LR = 0.003
 
 
 class WarmStartError(MetadataError):
@@ -100,7 +103,7 @@ def _from_front_end(name: str, net: LoadedNet) -> SeqNet:
     spec = NetSpec(
         hidden=int(arch["hidden"]),
         fc1=int(arch["fc1"]),
-        lr=DEFAULT["estimator"].lr,  # the rate of the recipe with a front end
+        lr=FRONT_END_LR,
         cell="lstm" if rnn.op_type == "LSTM" else "gru",
         dropout=float(arch.get("dropout", 0.0)),
         play=tuple(float(r) for r in arch.get("play", [])),
