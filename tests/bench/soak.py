@@ -44,6 +44,7 @@ import tempfile
 import threading
 import time
 import tracemalloc
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -260,6 +261,11 @@ class TimedStream:
         probe.wrap(self, "flush", "log write")
 
 
+def gen2_types() -> Counter[str]:
+    """The collector's oldest generation by type: what a growing gen2 count is made of."""
+    return Counter(type(o).__name__ for o in gc.get_objects(generation=2))
+
+
 def soak(minutes: float, seed: int, out: Path, warmup_min: float, trace: bool) -> dict[str, Any]:
     import dataclasses
 
@@ -327,7 +333,7 @@ def soak(minutes: float, seed: int, out: Path, warmup_min: float, trace: bool) -
                 next_rss += RSS_EVERY_S
                 rss.append((now - wall0, rss_mb()))
             if gen2_start is None and now - wall0 >= warmup_s:
-                gen2_start = len(gc.get_objects(generation=2))
+                gen2_start = gen2_types()
                 if trace:
                     tracemalloc.start(8)
                     heap["start"] = tracemalloc.take_snapshot()
@@ -345,7 +351,7 @@ def soak(minutes: float, seed: int, out: Path, warmup_min: float, trace: bool) -
             growth = tracemalloc.take_snapshot().compare_to(heap["start"], "lineno")
             heap["top"] = [str(stat) for stat in growth[:12]]
             tracemalloc.stop()
-        gen2_end = len(gc.get_objects(generation=2))
+        gen2_end = gen2_types()
         stop.set()
         for th in threads:
             th.join()
@@ -383,8 +389,9 @@ def soak(minutes: float, seed: int, out: Path, warmup_min: float, trace: bool) -
                 "slope_mb_per_h_after_warmup": round(rss_slope_mb_h(rss, warmup_s), 3),
             },
             gc={
-                "gen2_objects_after_warmup": gen2_start,
-                "gen2_objects_end": gen2_end,
+                "gen2_objects_after_warmup": sum((gen2_start or Counter()).values()),
+                "gen2_objects_end": sum(gen2_end.values()),
+                "gen2_growth_by_type": dict((gen2_end - (gen2_start or Counter())).most_common(8)),
             },
             host=probe.host_summary(),
             late_ticks={"count": len(late), "by_cause": cause_counts(late), "ticks": late},
