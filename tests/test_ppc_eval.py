@@ -46,6 +46,39 @@ def test_plan_holds_the_start_then_scores_all_but_the_warmup_loop() -> None:
     assert sweep[:, 0].max() == 0 and sweep[:, 1].min() == -25 and sweep[:, 1].max() == 30
 
 
+def test_the_non_repeating_path_is_scored_from_its_first_tick_under_the_airflow_limit() -> None:
+    p = evaluate.plan(evaluate.Case(evaluate.APERIODIC, evaluate.APERIODIC_SPEED_MM_S, 1))
+    assert p.scored == slice(0, len(p.targets))  # no settling hold, no warm-up loop
+    assert len(p.targets) * 0.02 == pytest.approx(evaluate.APERIODIC_S)
+    speeds = np.linalg.norm(np.diff(p.targets, axis=0), axis=1) / 0.02
+    assert speeds.mean() == pytest.approx(50.0, abs=0.1)
+    assert speeds.max() < max(evaluate.SPEEDS)  # the fastest the shapes are asked for
+    items = [i for i in evaluate.suite() if i.case.shape == evaluate.APERIODIC]
+    assert {i.mode for i in items if i.feedback == "off" and i.tail == "default"} == set(
+        evaluate.MODES
+    )
+    fed = {(i.feedback, i.tail) for i in items if i.mode == "ppc-ahead"}
+    assert fed == {(f, t) for f in ("off", "estimate", "mocap") for t in ("default", "held-out")}
+
+
+def test_the_non_repeating_path_on_the_twin_gives_the_lap_learner_nothing() -> None:
+    """With mocap on the default twin: tracked from its first tick, no lap ever locked, and a
+    row of its own in the feedback summary."""
+    from tailctl.ppc.models import SHIPPED_MODELS
+    from tailctl.ppc.pipeline import feedback_from_config
+
+    cfg = with_backend(load(None), "mock")
+    fb = feedback_from_config(cfg)
+    assert fb is not None and fb.laps is not None
+    case = evaluate.Case(evaluate.APERIODIC, evaluate.APERIODIC_SPEED_MM_S, 1)
+    models = load_models(SHIPPED_MODELS)
+    run = evaluate.closed_loop(cfg, models, case, "ppc-ahead", feedback="mocap", tip_feedback=fb)
+    assert fb.laps.locks == 0
+    assert run.row()["nrmse_pct"] < 1.5
+    (row,) = report.feedback_summary([run])
+    assert row["shapes"] == "non-repeating" and row["feedback"] == "mocap"
+
+
 def test_fk_sim_feeds_the_setpoints_to_the_fk_net(models_dir: Path) -> None:
     models = load_models(models_dir)
     case = evaluate.Case("square", 80.0, loops=2)

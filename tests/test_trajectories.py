@@ -92,9 +92,56 @@ def test_random_curve_is_reproducible_from_the_generator() -> None:
     assert np.array_equal(a, b) and not np.array_equal(a, c)
 
 
+def _closest_repeat_mm(path: np.ndarray, lags: range, stretch: int) -> float:
+    """The smallest, over ``lags``, of the largest gap (either axis) between targets one lag
+    apart within any ``stretch`` ticks in a row: below the lap learner's ``match_mm`` at some
+    lag means a lap it could lock onto."""
+    closest = math.inf
+    for lag in lags:
+        gap = np.abs(path[lag:] - path[:-lag]).max(axis=1)
+        worst = np.lib.stride_tricks.sliding_window_view(gap, stretch).max(axis=1)
+        closest = min(closest, float(worst.min()))
+    return closest
+
+
+def test_aperiodic_never_repeats_within_its_length() -> None:
+    from tailctl.ppc.laps import LapLearner
+
+    path = tr.aperiodic()
+    learner = LapLearner()
+    t = learner.tuning
+    # Every period the lap learner searches: ten times its tolerance apart, at the closest.
+    searched = range(t.min_period_ticks, t.max_period_ticks + 1)
+    assert _closest_repeat_mm(path, searched, t.match_ticks) > 10 * t.match_mm
+    # Any longer lag within the path too, though no lap that long could be locked onto.
+    longer = range(t.max_period_ticks, len(path) - t.match_ticks)
+    assert _closest_repeat_mm(path, longer, t.match_ticks) > 4 * t.match_mm
+    for tick, target in enumerate(path):  # the learner itself, tracking perfectly
+        learner.correction(tick, (target[0], target[1]))
+        learner.learn(tick, (target[0], target[1]))
+    assert learner.locks == 0 and learner.period == 0
+
+
+def test_aperiodic_stays_in_the_shapes_circle_at_its_mean_speed_from_rest() -> None:
+    path = tr.aperiodic(duration_s=40.0, mean_speed_mm_s=50.0)
+    assert len(path) == 2000
+    assert np.hypot(path[:, 0], path[:, 1]).max() <= tr.DEFAULT_RADIUS_MM + 1e-9
+    assert np.abs(path).max() > 0.95 * tr.DEFAULT_RADIUS_MM / math.sqrt(2)  # it fills it
+    speeds = tr.path_speeds(path)
+    assert speeds.mean() == pytest.approx(50.0, abs=0.1)
+    assert 1.3 * 50.0 < speeds.max() < 1.7 * 50.0  # the speed varies along it
+    assert np.array_equal(path[0], [0.0, 0.0]) and speeds[0] < 1.0  # at the centre, still
+    # Smooth: the velocity changes by little from tick to tick (no corner, no jump).
+    accel = np.linalg.norm(np.diff(path, 2, axis=0), axis=1) / 0.02**2
+    assert accel.max() < 200.0
+
+
 @pytest.mark.parametrize(
     "call",
     [
+        lambda: tr.aperiodic(duration_s=0.0),
+        lambda: tr.aperiodic(mean_speed_mm_s=0.0),
+        lambda: tr.aperiodic(ramp_s=float("nan")),
         lambda: tr.circle(radius_mm=0.0),
         lambda: tr.circle(speed_mm_s=-1.0),
         lambda: tr.circle(speed_mm_s=float("nan")),

@@ -12,7 +12,10 @@ Two places a mode's set-points can go:
 Every run follows one plan: hold the shape's first point for `SETTLE_S` (the tail travels
 there from rest and the nets' state warms up), then trace the shape ``loops`` times; the
 first loop is a warm-up and the rest is scored. Quasi-static polygons (paper §IV.C) run one
-loop, all scored. Reciprocating sweeps give the hysteresis rate (paper §IV.E).
+loop, all scored. Reciprocating sweeps give the hysteresis rate (paper §IV.E). The
+non-repeating path (`APERIODIC`) has no lap to warm up on and no lap for learning per lap to
+lock onto: it starts at the centre from rest and is scored from its first tick, so what the
+feedback knows of the tail when it starts counts.
 """
 
 from __future__ import annotations
@@ -40,11 +43,19 @@ CHUNK = 16
 #: Paper §IV.E reciprocating ranges: horizontal −35…20 mm, vertical −25…30 mm.
 SWEEPS = {"sweep-y": (0, -35.0, 20.0), "sweep-z": (1, -25.0, 30.0)}
 SWEEP_PERIOD_S = 4.0
+#: The smooth path that never repeats (`trajectories.aperiodic`): its length and mean speed.
+#: Its peak (76 mm/s) stays under the fastest of `SPEEDS`, the twin's airflow limit.
+APERIODIC = "aperiodic"
+APERIODIC_S = 40.0
+APERIODIC_SPEED_MM_S = 50.0
 
 
 @dataclass(frozen=True)
 class Case:
-    shape: str  # circle | hexagon | square | hexagon-qs | square-qs | sweep-y | sweep-z
+    """A shape (circle, hexagon, square, hexagon-qs, square-qs, sweep-y, sweep-z or
+    aperiodic) at a speed (aperiodic: its mean), traced ``loops`` times (aperiodic: once)."""
+
+    shape: str
     speed_mm_s: float
     loops: int = 3
 
@@ -109,6 +120,9 @@ def _loop(shape: str, speed: float) -> np.ndarray:
 
 
 def plan(case: Case) -> Plan:
+    if case.shape == APERIODIC:
+        path = trajectories.aperiodic(APERIODIC_S, case.speed_mm_s)
+        return Plan(path, slice(0, len(path)))
     loop = _loop(case.shape, case.speed_mm_s)
     settle = np.repeat(loop[:1], round(SETTLE_S / trajectories.TICK_S), axis=0)
     loops = np.concatenate([loop] * case.loops)
@@ -254,7 +268,7 @@ def twin_params(tail: str, plant: str = "chain") -> PlantParams:
 # ------------------------------------------------------------------------------- suite
 
 NON_STATIC = ("circle", "hexagon", "square")
-SPEEDS = (60.0, 75.0, 85.0)
+SPEEDS = (60.0, 75.0, 85.0)  # 85 mm/s: near the twin's airflow limit (docs/results.md)
 QUASI_STATIC = ("hexagon-qs", "square-qs")
 MODES = ("ik-only", "ppc", "ppc-ahead", "ppc-ikp", "linear", "linear-ahead")
 
@@ -279,17 +293,20 @@ def suite(
     noise_draws: int = 1,
 ) -> Iterator[Item]:
     """The whole evaluation, in report order: every mode open loop (the paper's Table III and
-    the baselines), then the default mode with feedback from the FK estimate and from mocap,
-    on the default twin and on a tail no training set had (``held_out``: see
-    `twin_params`). The feedback runs are repeated on ``noise_draws`` draws of the twin's
-    sensor and camera noise: a bang-bang loop amplifies small differences, and one draw moves
-    a figure by a few hundredths of a point."""
+    the baselines, and the non-repeating path), then the default mode with feedback from the
+    FK estimate and from mocap, on the default twin and on a tail no training set had
+    (``held_out``: see `twin_params`). The feedback runs are repeated on ``noise_draws``
+    draws of the twin's sensor and camera noise: a bang-bang loop amplifies small
+    differences, and one draw moves a figure by a few hundredths of a point."""
     for shape in NON_STATIC:
         for speed in speeds:
             case = Case(shape, speed, loops)
             for mode in MODES:
                 yield Item(case, mode)
             yield Item(case, "ik-only", "ik_gru")
+    aperiodic = Case(APERIODIC, APERIODIC_SPEED_MM_S, 1)
+    for mode in MODES:
+        yield Item(aperiodic, mode)
     qs = [Case(shape, trajectories.QUASI_STATIC_SPEED_MM_S, 1) for shape in QUASI_STATIC]
     for case in qs:
         for mode in ("ik-only", "ppc", "ppc-ahead"):
@@ -299,7 +316,8 @@ def suite(
             yield Item(
                 Case(shape, 2 * (SWEEPS[shape][2] - SWEEPS[shape][1]) / SWEEP_PERIOD_S, loops), mode
             )
-    shaped = [Case(shape, speed, loops) for shape in NON_STATIC for speed in speeds] + qs
+    shaped = [Case(shape, speed, loops) for shape in NON_STATIC for speed in speeds]
+    shaped += [*qs, aperiodic]
     for tail in ("default", held_out):
         for case in shaped:
             for feedback in SOURCES:

@@ -16,12 +16,25 @@ from typing import Any
 import numpy as np
 
 from tailctl.evaluation import scoring
-from tailctl.evaluation.evaluate import NON_STATIC, QUASI_STATIC, SWEEPS, Run, hysteresis_pct
+from tailctl.evaluation.evaluate import (
+    APERIODIC,
+    NON_STATIC,
+    QUASI_STATIC,
+    SWEEPS,
+    Run,
+    hysteresis_pct,
+)
 from tailctl.ppc.feedback import SOURCES
 from tailctl.ppc.trajectories import TICK_S
 
 #: The compensated modes whose gain over IK-only the report states.
 AIMED = ("ppc", "ppc-ahead", "ppc-ikp")
+#: The groups of shapes the feedback summary states apart.
+KINDS = (
+    ("non-static", NON_STATIC),
+    ("quasi-static", QUASI_STATIC),
+    ("non-repeating", (APERIODIC,)),
+)
 WHERE_TITLE = {
     "fk_sim": "FK-simulation (FK net as simulator)",
     "closed_loop": "Closed loop on the twin (daemon, real drivers, mock buses)",
@@ -46,15 +59,15 @@ def _open_loop(r: Run) -> bool:
 
 
 def feedback_summary(runs: Sequence[Run]) -> list[dict[str, Any]]:
-    """Worst nRMSE of the feedback runs' mode per tail and feedback, non-static and
-    quasi-static apart (the acceptance figures of the closed loop): over every noise draw,
-    and the mean over the draws of each draw's worst."""
+    """Worst nRMSE of the feedback runs' mode per tail and feedback, non-static,
+    quasi-static and non-repeating apart (the acceptance figures of the closed loop): over
+    every noise draw, and the mean over the draws of each draw's worst."""
     modes = {r.mode for r in runs if r.feedback != "off"}
     out = []
     tails = sorted({r.tail for r in runs}, key=lambda t: (t != "default", t))
     for tail in tails:
         for feedback in SOURCES:
-            for kind, shapes in (("non-static", NON_STATIC), ("quasi-static", QUASI_STATIC)):
+            for kind, shapes in KINDS:
                 got = [
                     (r.noise, float(r.row()["nrmse_pct"]))
                     for r in runs
@@ -208,7 +221,9 @@ def markdown(runs: Sequence[Run], bench: dict[str, Any] | None = None) -> str:
         lines += ["## Latency (`tailctl bench ppc`)", "", "```", json.dumps(bench), "```", ""]
     lines += [
         "nRMSE = the worse axis' RMSE / 200 mm workspace. Non-static shapes: radius 60 mm; "
-        f"quasi-static: {', '.join(QUASI_STATIC)} at 15 mm/s with 1 s dwells.",
+        f"quasi-static: {', '.join(QUASI_STATIC)} at 15 mm/s with 1 s dwells; "
+        f"non-repeating: {APERIODIC}, incommensurate sines at 50 mm/s mean from rest, scored "
+        "from its first tick.",
         "",
     ]
     return "\n".join(lines)
@@ -248,7 +263,8 @@ def plot(runs: Iterable[Run], path: Path, title: str) -> Path:
 
 
 def write(runs: Sequence[Run], out: Path, bench: dict[str, Any] | None = None) -> list[Path]:
-    """eval.md, eval.json and one PNG per place and non-static shape at its middle speed."""
+    """eval.md, eval.json and one PNG per place and non-static shape at its middle speed, the
+    non-repeating path and the sweeps."""
     out.mkdir(parents=True, exist_ok=True)
     rows = [r.row() for r in runs]
     data = {
@@ -261,7 +277,7 @@ def write(runs: Sequence[Run], out: Path, bench: dict[str, Any] | None = None) -
     written[0].write_text(markdown(runs, bench))
     written[1].write_text(json.dumps(data, indent=1) + "\n")
     for where in ("fk_sim", "closed_loop"):
-        for shape in NON_STATIC + tuple(SWEEPS):
+        for shape in (*NON_STATIC, APERIODIC, *SWEEPS):
             mine = [
                 r
                 for r in runs

@@ -15,6 +15,8 @@ TARGET datagram or the PPC pipeline.
   stays inside the workspace disc, because a B-spline lies in the convex hull of its control
   points and the control points are drawn inside the disc.
 - `line`: a straight move at constant speed, e.g. from the rest pose to a shape's first point.
+- `aperiodic`: a smooth path that never repeats (incommensurate sines in Y and Z), to judge
+  tracking where no lap recurs for learning per lap to lock onto.
 
 All functions are pure; randomness only comes from the ``numpy.random.Generator`` passed in.
 """
@@ -139,6 +141,44 @@ def line(start: Point, end: Point, speed_mm_s: float, period_s: float = TICK_S) 
     n = max(1, math.ceil(float(np.linalg.norm(b - a)) / step))
     t = np.arange(n + 1) / n
     return a + t[:, None] * (b - a)
+
+
+#: The golden ratio: of all frequency ratios the worst approximated by fractions, so the two
+#: axes of `aperiodic` come back into step least often.
+GOLDEN = (1 + math.sqrt(5)) / 2
+
+
+def aperiodic(
+    duration_s: float = 40.0,
+    mean_speed_mm_s: float = 50.0,
+    radius_mm: float = DEFAULT_RADIUS_MM,
+    period_s: float = TICK_S,
+    ramp_s: float = 1.0,
+) -> np.ndarray:
+    """``y = a sin θ, z = a sin(φ θ)``, φ the golden ratio: the axes' periods are
+    incommensurate, so the path never repeats, and ``a = radius_mm / √2`` keeps it within
+    ``radius_mm`` of the centre. It starts at the centre standing still (θ's rate rises from
+    0 over about ``ramp_s``: a tail at rest can follow from its first tick) and θ's rate is
+    chosen so the path's length is ``mean_speed_mm_s`` × ``duration_s``. The speed varies
+    along it, its peak about 1.5 × the mean (76 mm/s for the default 50).
+    """
+    _check_motion(mean_speed_mm_s, period_s)
+    _check_radius(radius_mm)
+    if not (math.isfinite(duration_s) and duration_s > 0):
+        raise ValueError(f"duration must be a positive number of s, got {duration_s!r}")
+    if not (math.isfinite(ramp_s) and ramp_s > 0):
+        raise ValueError(f"ramp must be a positive number of s, got {ramp_s!r}")
+    a = radius_mm / math.sqrt(2)
+    length = mean_speed_mm_s * duration_s
+    # Arc length as a function of θ, on a grid reaching past it (|dp/dθ| averages ≈ 1.2 a).
+    theta = np.linspace(0.0, 2.0 * length / a, 400_001)
+    rate = a * np.hypot(np.cos(theta), GOLDEN * np.cos(GOLDEN * theta))
+    arc = np.concatenate(([0.0], np.cumsum((rate[1:] + rate[:-1]) / 2 * np.diff(theta))))
+    end = float(np.interp(length, arc, theta))  # the θ at which the path is that long
+    t = np.arange(max(2, round(duration_s / period_s))) * period_s
+    warped = t - ramp_s * (1.0 - np.exp(-t / ramp_s))  # θ's rate: 0 at the start, then 1
+    x = end / (duration_s - ramp_s * (1.0 - math.exp(-duration_s / ramp_s))) * warped
+    return np.column_stack((a * np.sin(x), a * np.sin(GOLDEN * x)))
 
 
 def polygon_dwell_points(
