@@ -13,8 +13,10 @@ behaviour) and, after the run, names a cause for every tick that started later t
 
 A late tick is explained by an event that overlaps the window from one period before its
 deadline to its start, or by a host sample around it with steal or a busy machine; a tick
-that nothing explains is listed as such, never dropped. The rings hold the last minute or so:
-the soak asks for the causes every half second, so the probe's own memory stays flat.
+that nothing explains is listed as such, never dropped. The soak asks for the causes every
+half second and then `forget`s what is older than `KEEP_S`, so the probe's own memory is flat
+from the start: a first version kept 20,000 events and was most of the soak's RSS slope
+(≈ 6 MB/h) until its ring was full.
 """
 
 from __future__ import annotations
@@ -31,6 +33,8 @@ from typing import Any
 LATE_S = 0.005
 CPU_PERIOD_S = 0.5
 EVENTS_KEPT = 20_000
+#: Events and samples older than this are forgotten once the soak has asked about them.
+KEEP_S = 5.0
 SAMPLES_KEPT = 240
 #: Shorter events cannot make a tick 5 ms late on their own; they are not kept.
 MIN_EVENT_S = 0.0005
@@ -136,6 +140,14 @@ class HostProbe:
             last = now
 
     # ---- after the run
+
+    def forget(self, before: float) -> None:
+        """Drop the events that ended, and the samples taken, before ``before``."""
+        events, cpu = self.events, self.cpu
+        while events and events[0].end < before:
+            events.popleft()
+        while cpu and cpu[0][0] < before:
+            cpu.popleft()
 
     def causes(self, started: float, deadline: float, period: float) -> list[str]:
         """Every probe event or host condition that overlaps ``[deadline - period, started]``."""

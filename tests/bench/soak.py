@@ -67,7 +67,7 @@ from tailctl.telemetry.recording_mcap import McapSink
 from tailctl.telemetry.sdnotify import Notifier
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/: the shared link model
-from host_probe import LATE_S, HostProbe  # tests/bench/: beside this script
+from host_probe import KEEP_S, LATE_S, HostProbe  # tests/bench/: beside this script
 from lossy import LossyLink
 
 CHUNK = 10
@@ -329,6 +329,7 @@ def soak(minutes: float, seed: int, out: Path, warmup_min: float, trace: bool) -
             done = max(checked, daemon.ticks - 1)  # the newest tick may be mid-way
             late += late_ticks(runtime, probe, period, checked, done)
             checked = done
+            probe.forget(now - KEEP_S)
             if now >= next_rss:
                 next_rss += RSS_EVERY_S
                 rss.append((now - wall0, rss_mb()))
