@@ -62,7 +62,7 @@ def test_fit_keeps_the_fir_start_unless_validation_improves() -> None:
     assert "linear path at its ridge solution" in lines[0]
     start = float(lines[0].split("  val ")[1].split()[0])
     assert stream_mse(net, seqs[2:]) == pytest.approx(hist.best_val, rel=1e-5)
-    assert hist.best_val <= start and hist.epochs == 3
+    assert hist.best_val <= start + 5e-5 and hist.epochs == 3  # the log prints 4 decimals
 
 
 def test_planned_epochs_scale_with_the_data() -> None:

@@ -229,7 +229,7 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
         patience=args.patience,
         max_seconds=args.max_seconds,
         seed=args.seed,
-        **({"ticks": args.ticks} if args.ticks else {}),
+        ticks=args.ticks,
     )
 
 
@@ -446,8 +446,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     tr.add_argument(
         "--ticks",
         type=float,
-        help="auto schedule: training ticks each net sees over its run (default 2e6; epochs "
-        "= ticks / the training sets' ticks, at least 12)",
+        help="auto schedule: training ticks each net sees over its run (default: the "
+        "recipe's, 2e6, the estimator 4e6; epochs = ticks / the training sets' ticks, at "
+        "least 12)",
     )
     tr.add_argument("--hidden", type=int, help="override Table I hidden units (all nets)")
     tr.add_argument("--fc1", type=int, help="override Table I FC1 size (all nets)")

@@ -27,6 +27,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from tailctl.learn.schedule import TICKS_BUDGET
+
 Tensor = torch.Tensor
 
 
@@ -47,6 +49,7 @@ class NetSpec:
     # "plateau": Table I's rate ``lr``, halved on plateaus, a clock; "auto": the rate found by a
     # range test (``lr`` its ceiling), epochs from the data, a cosine (`tailctl.learn.schedule`)
     schedule: str = "plateau"
+    ticks: float = TICKS_BUDGET  # "auto": training ticks seen over the run
 
 
 #: IK rate measured on the twin: Table I's 0.015 left the IK LSTM in a state whose pressures
@@ -85,6 +88,10 @@ PLAY_STD = (0.1, 0.2, 0.4, 0.8, 1.6)
 #: sets, its pressure RMSE staying at the floor (docs/models.md).
 UNSEEN_WEIGHT = 0.1
 RESIDUAL = NetSpec(64, 64, 0.01, dropout=0.0, play=PLAY_STD, taps=32, schedule="auto")
+#: The estimator's data has the slow paths sets too, and more passes help it: on 18 paper +
+#: 9 paths sets of continuum tails 3 and 7, test RMSE over the FIR's 0.67 / 0.41 and
+#: 0.58 / 0.41 with 2e6 ticks, 0.66 / 0.37 and 0.58 / 0.37 with 4e6.
+ESTIMATOR_TICKS = 4e6
 DEFAULT = {
     **TABLE_I,
     **{
@@ -92,7 +99,7 @@ DEFAULT = {
         for name in ("ik", "ikp", "ik_gru")
     },
     "fk": RESIDUAL,
-    "estimator": RESIDUAL,
+    "estimator": dataclasses.replace(RESIDUAL, ticks=ESTIMATOR_TICKS),
 }
 
 #: Named configurations for ``tailctl train --config``.

@@ -22,8 +22,11 @@ from collections.abc import Callable, Iterable
 import numpy as np
 import torch
 
-#: Training ticks seen over a run. Measured on continuum tail 3 (46 k training ticks, FK):
-#: the validation loss flattens by about 40 epochs of the cosine.
+#: Training ticks seen over a run, unless the net's spec or ``--ticks`` says otherwise.
+#: Measured with the residual FK (test RMSE over the FIR's, Y / Z): on continuum tails 3 and
+#: 7, 0.33 / 0.34 and 0.39 / 0.39 with 2e6 (53 epochs of 38 k ticks), 0.35 / 0.35 and
+#: 0.44 / 0.42 with 4e6: longer runs fit the paper sets' held states more closely than the
+#: validation part can catch.
 TICKS_BUDGET = 2_000_000
 MIN_EPOCHS = 12
 #: The first epochs of the cosine rise linearly from a tenth of the peak (Adam's moments are

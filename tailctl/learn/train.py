@@ -52,7 +52,7 @@ class TrainConfig:
     max_seconds: float | None = None  # None: PLATEAU_SECONDS for ``plateau``, none for ``auto``
     seed: int = 0
     lr: float | None = None  # None: the net's rate (``auto``: found, the net's is the ceiling)
-    ticks: float = schedule.TICKS_BUDGET  # ``auto``: training ticks seen over the run
+    ticks: float | None = None  # ``auto``: training ticks seen over the run; None: the net's
     input_noise: float = 0.0  # std of Gaussian noise on the normalised inputs in training
     # Fine-tuning: the net as given is the first candidate (training must beat it on
     # validation to replace it), and its linear path is not refitted.
@@ -213,13 +213,14 @@ def fit(
 
     epochs, patience, max_seconds = cfg.max_epochs, cfg.patience, cfg.max_seconds
     if auto:
-        epochs = schedule.planned_epochs(sum(len(x) for x, _ in train), cfg.max_epochs, cfg.ticks)
+        ticks = cfg.ticks or net.spec.ticks
+        epochs = schedule.planned_epochs(sum(len(x) for x, _ in train), cfg.max_epochs, ticks)
         # A quarter of the plan without a better validation: the cosine is not going to help.
         patience = min(cfg.patience, max(8, epochs // 4))
         if cfg.lr is None:
             lr, _ = schedule.find_lr(net, opt, epoch_losses(), step, net.spec.lr)
         log(
-            f"{label} schedule: {epochs} epochs planned ({cfg.ticks:.3g} training ticks seen), "
+            f"{label} schedule: {epochs} epochs planned ({ticks:.3g} training ticks seen), "
             f"peak lr {lr:.3g}" + ("" if cfg.lr else f" (range test, ceiling {net.spec.lr:g})")
         )
     elif max_seconds is None:
