@@ -242,6 +242,10 @@ class PPCConfig:
     # Learning per lap (tailctl.ppc.laps): on a path that repeats, the aims learn from the
     # earlier laps' tip error, within feedback_max_mm.
     lap_learning: bool = True
+    # Where the feedback's model of the tail is kept across starts (tailctl.ppc.feedback_state):
+    # auto = feedback.json in models_dir if writable, else /var/lib/tailctl/feedback.json (the
+    # shipped models are package data), none on mock buses; a file; null = not kept.
+    feedback_state: str | None = "auto"
 
 
 @dataclass(frozen=True)
@@ -370,6 +374,10 @@ def _validate(cfg: Config) -> None:
             f"{sf.vacuum_kpa:g} kPa leaves no pressure to verify valves in: it must be more than "
             f"2 × verify_headroom_kpa ({sf.verify_headroom_kpa:g}) below supply_kpa "
             f"{sf.supply_kpa:g}",
+        )
+    if cfg.ppc.feedback_state is not None and not cfg.ppc.feedback_state.strip():
+        raise ConfigError(
+            "ppc.feedback_state", f"{cfg.ppc.feedback_state!r} names no file: a path, auto or null"
         )
     _validate_net(cfg.net)
 

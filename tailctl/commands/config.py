@@ -161,6 +161,11 @@ MEANINGS: dict[str, str] = {
         "farthest the feedback and learning per lap may move an aim from its target"
     ),
     "PPCConfig.lap_learning": "on a path that repeats, learn a correction per phase of the lap",
+    "PPCConfig.feedback_state": (
+        "file the feedback's model of the tail is kept in across starts: `auto` = "
+        "`feedback.json` in `models_dir` if the daemon may write there, else (and with the "
+        "shipped models) `/var/lib/tailctl/feedback.json`, none on mock buses; null = not kept"
+    ),
     # recorder, viz, logging
     "RecorderConfig.enabled": "record every start of the daemon into a new folder under `dir`",
     "RecorderConfig.dir": "where those recordings go",

@@ -30,6 +30,7 @@ from tailctl.config import N_CHANNELS, Config
 from tailctl.daemon import Runtime, recording_header
 from tailctl.hal.rig import open_hardware
 from tailctl.net.protocol import TelemetryFlag
+from tailctl.ppc.feedback_state import FeedbackMemory
 from tailctl.ppc.pipeline import pipeline_or_reason
 from tailctl.telemetry import logs
 from tailctl.telemetry.recorder import Recorder, is_recording
@@ -89,6 +90,7 @@ def _run(args: argparse.Namespace) -> int:
                 ppc_unavailable=why_not,
                 recorder=recorder,
                 viz_default=args.sim,
+                memory=None if pipeline is None else FeedbackMemory.for_pipeline(cfg, pipeline),
             )
             if args.sim:
                 inputs = runtime.daemon.inputs
@@ -136,6 +138,8 @@ def _status(args: argparse.Namespace) -> int:
     fb = status.get("feedback", {})
     print(f"mode       {status.get('mode')}   ppc: {status.get('ppc')}")
     print(f"feedback   {fb.get('in_effect')} (ppc.feedback: {fb.get('setting')})")
+    if "state" in fb:
+        print(f"learned    {state_line(fb['state'])}")
     print(
         f"ticks      {status.get('ticks')} at {status.get('rate_hz')} Hz, "
         f"{status.get('overruns')} overruns, {status.get('skipped')} skipped"
@@ -153,6 +157,27 @@ def _status(args: argparse.Namespace) -> int:
     if "viz" in status:
         print(f"live view  {status['viz']}")
     return EXIT_OK
+
+
+def _age(seconds: float) -> str:
+    for unit, size in (("d", 86_400), ("h", 3_600), ("min", 60)):
+        if seconds >= size:
+            return f"{seconds / size:.1f} {unit}"
+    return f"{seconds:.0f} s"
+
+
+def state_line(state: dict[str, Any]) -> str:
+    """The feedback's state file in one line of `tailctl status`: loaded or why not, and how
+    old the state on disk is."""
+    line = (
+        "loaded from the state file" if state.get("loaded") else f"cold start ({state.get('why')})"
+    )
+    age = state.get("age_s")
+    if age is not None:
+        line += f"; the state on disk is {_age(float(age))} old"
+    if state.get("unsaved"):
+        line += "; the last save FAILED (the daemon's log: feedback.state_unsaved)"
+    return line
 
 
 def recorder_line(rec: dict[str, Any]) -> str:

@@ -1,6 +1,6 @@
-"""The asyncio side of a running daemon: the UDP server, telemetry, recorder, signals, sd_notify
-and lifecycle. It reaches the tick only through `Inputs`, so the tick never waits for the
-network."""
+"""The asyncio side of a running daemon: the UDP server, telemetry, recorder, signals, sd_notify,
+the feedback's state file and lifecycle. It reaches the tick only through `Inputs`, so the tick
+never waits for the network or the disk."""
 
 from __future__ import annotations
 
@@ -9,7 +9,8 @@ import gc
 import signal
 import sys
 import time
-from typing import Any
+from contextlib import suppress
+from typing import TYPE_CHECKING, Any
 
 import structlog
 
@@ -20,7 +21,7 @@ from tailctl.daemon.inputs import SetpointPipeline, route
 from tailctl.daemon.loop import SWITCH_INTERVAL_S, DeadlineLoop
 from tailctl.daemon.tick import Daemon, TickRecord
 from tailctl.hal.rig import Hardware
-from tailctl.net.protocol import Message, Telemetry
+from tailctl.net.protocol import Command, Kind, Message, Telemetry
 from tailctl.telemetry.channels import Clock
 from tailctl.telemetry.foxglove import FoxgloveServer
 from tailctl.telemetry.publisher import TelemetryPublisher, age_ms, telemetry_flags
@@ -28,7 +29,13 @@ from tailctl.telemetry.recorder import Recorder
 from tailctl.telemetry.retention import MB
 from tailctl.telemetry.sdnotify import Notifier
 
+if TYPE_CHECKING:
+    from tailctl.ppc.feedback_state import FeedbackMemory
+
 log = structlog.get_logger("tailctl.daemon")
+#: How often what the feedback learned is written to its state file while running (and at
+#: stop): a power cut loses at most this much learning; two fsyncs on an SD card are cheap.
+SAVE_EVERY_S = 30.0
 
 
 class Runtime:
@@ -44,8 +51,11 @@ class Runtime:
         recorder: Recorder | None = None,
         notifier: Notifier | None = None,
         viz_default: bool = False,
+        memory: FeedbackMemory | None = None,
     ) -> None:
-        """``viz_default``: whether the live view runs when ``viz.enabled`` is null."""
+        """``viz_default``: whether the live view runs when ``viz.enabled`` is null;
+        ``memory``: the feedback's state file (`tailctl.ppc.feedback_state`), loaded at start
+        and on resume, saved every `SAVE_EVERY_S` and at stop."""
         from tailctl.net.server import NetServer
 
         self.cfg = cfg
@@ -59,6 +69,7 @@ class Runtime:
         if pipeline is None and ppc_unavailable:
             self.daemon.inputs.ppc_unavailable = ppc_unavailable
         self.recorder = recorder
+        self.memory = memory
         self.notifier = notifier or Notifier()
         self.torso = TorsoCompensation(
             cfg.mount, cfg.net.workspace_radius_mm, 1.0 / cfg.control.rate_hz
@@ -173,6 +184,15 @@ class Runtime:
     # ---- asyncio thread
 
     def _on_message(self, msg: Message, source: tuple[str, int], now: float) -> None:
+        if (
+            self.memory is not None
+            and msg.kind is Kind.COMMAND
+            and msg.body is Command.RESUME
+            and self.daemon.supervisor.state is not State.RUN
+        ):
+            # Before the command reaches the tick: a state file put there while paused is
+            # handed over for the reset that the resume makes.
+            self.memory.reload_if_changed()
         route(self.daemon.inputs, self.torso, msg, now)
 
     def status(self) -> dict[str, Any]:
@@ -241,7 +261,18 @@ class Runtime:
         model = getattr(pipeline, "feedback", None)
         if model is not None:
             out.update(model.figures())
+            memory = self.memory
+            out["state"] = (
+                {"loaded": False, "why": "not kept"} if memory is None else memory.status()
+            )
         return out
+
+    async def _keep_state(self, memory: FeedbackMemory) -> None:
+        """Save what the feedback learned every `SAVE_EVERY_S`, in a worker thread: an fsync
+        on a slow card must not hold up the datagrams this thread serves."""
+        while True:
+            await asyncio.sleep(SAVE_EVERY_S)
+            await asyncio.to_thread(memory.save)
 
     async def run(self) -> int:
         """Serve until SIGTERM/SIGINT (exit 0) or a failed tick loop (exit 1)."""
@@ -268,16 +299,26 @@ class Runtime:
             ppc=self.daemon.inputs.ppc_unavailable or "ready",
             recording=None if self.recorder is None else str(self.recorder.path),
         )
+        memory = self.memory
+        if memory is not None:
+            memory.load()  # before the tick runs: it starts from what was learned
         sys.setswitchinterval(SWITCH_INTERVAL_S)
         gc.collect()
         gc.freeze()
         self.loop_thread.start()
+        saver = None if memory is None else asyncio.create_task(self._keep_state(memory))
         try:
             await self._done.wait()
         finally:
             for sig in (signal.SIGTERM, signal.SIGINT):
                 self._aio.remove_signal_handler(sig)
+            if saver is not None:
+                saver.cancel()
+                with suppress(asyncio.CancelledError):
+                    await saver
             self.loop_thread.join()
+            if memory is not None and memory.save():
+                log.info("feedback.state_saved", path=str(memory.path))
             self.server.close()
             self.publisher.close()
             if self.viz is not None:

@@ -13,7 +13,9 @@ in `tailctl.evaluation`, and neither is imported from here. Modules (imported on
 - `linear`     the ridge-regression baseline (``models/linear.json``), loaded and applied
 - `feedback`   task-space feedback: the chain identified online from the tip, its inversion
 - `laps`       learning per lap on a repeating path: period detection, per-phase corrections
+- `feedback_state`  the feedback's model of the tail kept across starts (a state file)
 - `pipeline`   `Pipeline`: modes, look-ahead, clipping, resets, FK estimate — the daemon's
                `SetpointPipeline`; `open_pipeline(dir, mode, min_kpa, max_kpa)`
-- `trajectories`  target shapes (circle, hexagon, square, quasi-static, random curves)
+- `trajectories`  target shapes (circle, hexagon, square, quasi-static, random curves, a
+                  path that never repeats)
 """

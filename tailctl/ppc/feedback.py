@@ -28,6 +28,10 @@ correction per phase of the lap, learned from the earlier laps' error (``laps``)
 
 Scalar arithmetic, a few 3-vector products a tick; the daemon's limits still clamp every
 set-point, and the correction itself is bounded (`FeedbackTuning.max_mm`).
+
+What is learned of the tail (`Learned`: the model, its covariance, the hand-over offset) is
+kept across starts by `tailctl.ppc.feedback_state`; what is learned of a path (the lap
+corrections, the aims in flight) is not.
 """
 
 from __future__ import annotations
@@ -72,6 +76,43 @@ class FeedbackTuning:
     #: the raw targets. So does a hold, whose one aim cannot tell a gain from an offset.
     gain_range: tuple[float, float] = (0.4, 1.6)
     max_cross: float = 0.5
+
+
+@dataclass(frozen=True)
+class Learned:
+    """What the feedback knows of the tail rather than of a path: the identified chain
+    (theta, row-major 3 × 2 with rows c_y, c_z, 1, in units of `_SCALE`), how sure it is of it
+    (the Kalman covariance, row-major 3 × 3: a restored model moves as slowly as the one that
+    was running) and mocap − estimate (the estimator's error on this tail, for the hand-over).
+    """
+
+    theta: tuple[float, ...]
+    cov: tuple[float, ...]
+    handover_mm: tuple[float, float]
+
+
+def implausible(learned: Learned, tuning: FeedbackTuning) -> str | None:
+    """Why ``learned`` is not a state `TipFeedback` can reach (a corrupt or foreign file),
+    or None: the gains within `FeedbackTuning.gain_range` and ``max_cross``, the covariance
+    symmetric and positive definite, every offset inside the workspace."""
+    t, cov, handover = learned.theta, learned.cov, learned.handover_mm
+    if len(t) != 6 or len(cov) != 9 or len(handover) != 2:
+        return "theta needs 6 numbers, cov 9, handover_mm 2"
+    if not all(math.isfinite(v) for v in (*t, *cov, *handover)):
+        return "a number is not finite"
+    lo, hi = tuning.gain_range
+    cross = tuning.max_cross + 1e-9
+    if not (lo - 1e-9 <= t[0] <= hi + 1e-9 and lo - 1e-9 <= t[3] <= hi + 1e-9):
+        return f"gains {t[0]:.3g}, {t[3]:.3g} outside {lo:g}–{hi:g}"
+    if abs(t[1]) > cross or abs(t[2]) > cross:
+        return f"cross gains {t[1]:.3g}, {t[2]:.3g} beyond ±{tuning.max_cross:g}"
+    offsets = (t[4] * _SCALE, t[5] * _SCALE, *handover)
+    if max(abs(v) for v in offsets) > tuning.workspace_mm:
+        return f"an offset beyond the workspace's {tuning.workspace_mm:g} mm"
+    c = np.array(cov).reshape(3, 3)
+    if not np.allclose(c, c.T, rtol=1e-6, atol=1e-12) or np.linalg.eigvalsh(c).min() <= 0.0:
+        return "cov is not symmetric positive definite"
+    return None
 
 
 def bounded(ty: float, tz: float, cy: float, cz: float, max_mm: float) -> tuple[float, float]:
@@ -119,6 +160,8 @@ class TipFeedback:
         self._now = 0  # the newest tick seen
         self._mocap_last = (0.0, 0.0)
         self._offset = (0.0, 0.0)  # mocap − estimate, for the hand-over
+        # A `Learned` to take up at the next reset, as the lists and tuple the tick reads.
+        self._restore: tuple[list[float], list[float], tuple[float, float]] | None = None
 
     # ------------------------------------------------------------------ aiming
 
@@ -134,9 +177,31 @@ class TipFeedback:
             return "estimate"
         return "mocap" if fresh else "estimate"
 
+    def learned(self) -> Learned:
+        """What is learned of the tail now. Safe from another thread: the tick replaces these
+        lists and the tuple on every update, never changes one in place."""
+        return Learned(tuple(self._t), tuple(self._cov), self._offset)
+
+    def restore(self, learned: Learned) -> None:
+        """Go on from ``learned`` (checked by `implausible`) instead of the identity; only
+        while no tick runs (before the loop starts)."""
+        self._t, self._cov, self._offset = (
+            list(learned.theta),
+            list(learned.cov),
+            learned.handover_mm,
+        )
+
+    def restore_at_reset(self, learned: Learned) -> None:
+        """`restore` at the next `reset` (the daemon resets on resume), from another thread:
+        the model never changes under a path in flight."""
+        self._restore = (list(learned.theta), list(learned.cov), learned.handover_mm)
+
     def reset(self) -> None:
-        """A pause or a gap: the aims no longer continue; what was learned of the tail stays,
-        what was learned of the path (the lap corrections) does not."""
+        """A pause or a gap: the aims no longer continue; what was learned of the tail stays
+        (or what `restore_at_reset` handed over replaces it), what was learned of the path (the
+        lap corrections) does not."""
+        if self._restore is not None:
+            (self._t, self._cov, self._offset), self._restore = self._restore, None
         self._aimed = [-1] * _HISTORY
         self._est_tick = [-1] * _HISTORY
         if self.laps is not None:

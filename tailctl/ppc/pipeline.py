@@ -188,6 +188,14 @@ class Pipeline:
         self._last_tick = None
 
     @property
+    def uses(self) -> tuple[str, ...]:
+        """The models the mode's chain and the tip estimate run through (``linear``: the
+        ridge map): what the feedback's model of the chain was learned through."""
+        chain = ("linear",) if self._mode.startswith("linear") else _needs(self._mode, self.ik)
+        estimate = (self.estimator,) if self._estimator is not None else ()
+        return tuple(dict.fromkeys((*chain, *estimate)))
+
+    @property
     def feedback_source(self) -> str:
         """What the aims are corrected from now: off, estimate or mocap."""
         return "off" if self.feedback is None else self.feedback.source
@@ -283,12 +291,15 @@ def feedback_from_config(cfg: Config, kind: type[TipFeedback] = TipFeedback) -> 
     )
 
 
-def pipeline_from_config(cfg: Config) -> Pipeline:
-    """The daemon's pipeline: ``ppc.models_dir`` (unset: the shipped models), ``ppc.mode``,
+def pipeline_from_config(cfg: Config, models: Models | None = None) -> Pipeline:
+    """The daemon's pipeline: ``ppc.models_dir`` (unset: the shipped models; ``models``: that
+    folder already loaded, for another start in one process), ``ppc.mode``,
     ``ppc.ahead_ticks``, clipped to ``limits``; `PipelineError` names what is wrong."""
-    directory = models_dir(cfg.resolve(cfg.ppc.models_dir) if cfg.ppc.models_dir else None)
-    return open_pipeline(
-        directory,
+    if models is None:
+        directory = models_dir(cfg.resolve(cfg.ppc.models_dir) if cfg.ppc.models_dir else None)
+        models = load_models(directory)
+    return Pipeline(
+        models,
         cfg.ppc.mode,
         cfg.limits.min_kpa,
         cfg.limits.max_kpa,
