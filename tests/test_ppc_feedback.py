@@ -260,6 +260,7 @@ def test_daemon_runs_estimate_feedback_and_says_so(cfg: Config) -> None:
         status = runtime.status()["feedback"]
         assert status["setting"] == "auto" and status["in_effect"] == "estimate"
         assert status["estimator"] == "estimator"  # the shipped folder has one
+        assert status["state"] == {"loaded": False, "why": "not kept"}  # no state file given
 
 
 def test_wild_mocap_is_dropped_and_set_points_stay_inside_the_limits(cfg: Config) -> None:

@@ -411,3 +411,42 @@ def test_an_empty_state_path_is_a_config_error() -> None:
 
     with pytest.raises(ConfigError, match=r"ppc\.feedback_state: ' ' names no file"):
         from_dict({"ppc": {"feedback_state": " "}})
+
+
+def test_a_busy_daemons_status_with_the_state_fits_one_signed_datagram(
+    cfg: Config, models: Models, tmp_path: Path
+) -> None:
+    """The state's few bytes on top of everything else a busy daemon reports (mocap, a locked
+    lap, a recorder, the live view, a refused file): still one STATUS reply."""
+    from tailctl.daemon import Runtime
+    from tailctl.daemon.runtime import recording_header
+    from tailctl.net import protocol
+    from tailctl.ppc.trajectories import circle
+    from tailctl.telemetry.recorder import Recorder
+
+    path = tmp_path / FILENAME
+    path.write_text("{}")
+    with SimRig(cfg) as rig:
+        pipeline = pipeline_from_config(rig.cfg, models)
+        memory = _memory(rig.cfg, pipeline, path)
+        assert memory.load() is False
+        name = tmp_path / "recordings" / "20261218T201700Z"
+        recorder = Recorder(name, recording_header(rig.cfg), rate_hz=rig.cfg.control.rate_hz)
+        runtime = Runtime(
+            rig.cfg, rig.hardware, pipeline=pipeline, memory=memory, recorder=recorder
+        )
+        steps = LockStep(runtime.daemon, rig.twin.step)
+        inputs = runtime.daemon.inputs
+        inputs.put_command(Command.RESUME, steps.now)
+        loop = circle(speed_mm_s=75.0)
+        for i in range(700):
+            inputs.put_targets(loop[(i + np.arange(16)) % len(loop)], steps.now, seq=i)
+            inputs.put_mocap(tuple(rig.twin.tip_mm), steps.now)
+            steps.tick()
+        recorder.close()
+        body = {"request_seq": 10**6, "net": runtime.server.counters(), **runtime.status()}
+    fb = body["feedback"]
+    assert fb["laps"]["locks"] == 1 and fb["state"] == {"loaded": False, "why": "corrupt"}
+    body["viz"] = {"clients": 4, "sent": 10**7, "dropped": 10**5, "rejected": 100}
+    reply = protocol.encode_status_reply(body, 1, 2, b"k" * 32)  # raises if it does not fit
+    assert len(reply) <= protocol.MAX_DATAGRAM
