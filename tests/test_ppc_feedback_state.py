@@ -340,54 +340,61 @@ def test_where_the_state_is_kept(tmp_path: Path) -> None:
     assert state_path(no_feedback) is None
 
 
-def test_the_running_daemon_loads_at_start_saves_at_stop_and_says_how_old(
-    cfg: Config, models: Models, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+def test_the_running_daemon_loads_at_start_saves_while_running_and_at_stop_and_says_how_old(
+    cfg: Config, models: Models, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Real time on mock buses: the state on disk is in effect from the first tick, status
-    says so with its age, and what was learned while tracking is on disk after SIGTERM's
-    path (a stop request) with no temp file left."""
+    says so with its age, what is learned while tracking reaches the disk while running
+    (every `SAVE_EVERY_S`, here shortened) and at SIGTERM's path (a stop request), with no
+    temp file left."""
     import asyncio
     import threading
     import time
 
     from tailctl.commands.daemon import state_line
-    from tailctl.daemon import Runtime
+    from tailctl.daemon import Runtime, runtime
     from tailctl.hal.rig import open_hardware
     from tailctl.telemetry.sdnotify import Notifier
 
+    monkeypatch.setattr(runtime, "SAVE_EVERY_S", 0.05)
     path = tmp_path / FILENAME
     donor = _memory(cfg, pipeline_from_config(cfg, models), path)
     _saved_state(donor)
     local = dataclasses.replace(cfg, net=dataclasses.replace(cfg.net, bind="127.0.0.1", port=0))
     pipeline = pipeline_from_config(local, models)
     memory = _memory(local, pipeline, path)
-    runtime = Runtime(
+    rt = Runtime(
         local, open_hardware(local), pipeline=pipeline, notifier=Notifier({}), memory=memory
     )
     seen: dict[str, object] = {}
 
     def drive() -> None:
-        while runtime.publisher is None:
+        while rt.publisher is None:
             time.sleep(0.005)
         seen["at_start"] = pipeline.feedback.learned()  # type: ignore[union-attr]
-        seen["status"] = runtime.status()["feedback"]["state"]
-        inputs = runtime.daemon.inputs
+        seen["status"] = rt.status()["feedback"]["state"]
+        inputs = rt.daemon.inputs
         inputs.put_command(Command.RESUME, time.monotonic())
-        ticks = runtime.daemon.ticks
+        ticks = rt.daemon.ticks
         k = 0
-        while runtime.daemon.ticks < ticks + 25:  # tracking: the estimate teaches the model
+        while rt.daemon.ticks < ticks + 25:  # tracking: the estimate teaches the model
             inputs.put_targets(
                 np.array([[30.0 * np.cos(k / 9), 30.0 * np.sin(k / 9)]] * 16), time.monotonic()
             )
             k += 1
             time.sleep(0.01)
+        deadline = time.monotonic() + 30.0  # a bound on a broken saver, not a figure
+        while json.loads(path.read_text())["saved_at"] == 1_000.0:
+            assert time.monotonic() < deadline, "no periodic save"
+            time.sleep(0.01)
+        seen["periodic"] = json.loads(path.read_text())["learned"]["theta"]
         inputs.request_stop("test done")
 
     driver = threading.Thread(target=drive)
     driver.start()
-    code = asyncio.run(runtime.run())
+    code = asyncio.run(rt.run())
     driver.join()
-    runtime.daemon.hw.close()
+    rt.daemon.hw.close()
     assert code == 0
     assert seen["at_start"] == donor.feedback.learned()
     status = seen["status"]
@@ -398,6 +405,7 @@ def test_the_running_daemon_loads_at_start_saves_at_stop_and_says_how_old(
     assert saved["saved_at"] > 1_000.0 and memory.status()["age_s"] <= 60
     assert tuple(saved["learned"]["theta"]) == pipeline.feedback.learned().theta  # type: ignore[union-attr]
     assert tuple(saved["learned"]["theta"]) != donor.feedback.learned().theta
+    assert seen["periodic"] != list(donor.feedback.learned().theta)  # saved while running
     assert [p.name for p in tmp_path.iterdir()] == [FILENAME]
     assert state_line(status).startswith("loaded from the state file; the state on disk is ")
     line = state_line({"loaded": False, "why": "other models", "unsaved": True})
