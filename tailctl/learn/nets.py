@@ -75,19 +75,22 @@ PLAY_STD = (0.1, 0.2, 0.4, 0.8, 1.6)
 #: outputs: a linear Prandtl–Ishlinskii model with dynamics, started at its ridge solution,
 #: so the net starts as a FIR and keeps that start unless it validates better) and a narrow
 #: LSTM (64/64, no dropout) that learns the residual, on the auto schedule (the rate found
-#: below a ceiling of 0.01, the epochs planned from the data). Measured on continuum tail 3:
-#: Table I's FK on Table I's schedule validated at 0.025 against the FIR start's 0.034,
-#: Table I's sizes with the linear path and the auto schedule at 0.026 (it overfits: train
-#: 0.016), this net at 0.012 by its 5th epoch. Earlier, on twin tails with hysteresis ×2.2
-#: and ×2.5, as test RMSE over the FIR's (Y/Z): Table I's LSTM 0.83/0.77, with the play
-#: front end 0.66–0.73, with the linear path too 0.16–0.18. The IK family and P-comp keep
-#: Table I's sizes and schedule: neither the front end nor the linear path moved IK off its
-#: FIR. What moved the IK family is its loss: a 2-D tip shows two of the 10 pressure
-#: directions, and weighting the error along the other eight by `UNSEEN_WEIGHT` took the tip
-#: error of the IK's pressures through the FK from 6.5 to 3.6 mm on the paper's 18 twin
-#: sets, its pressure RMSE staying at the floor (docs/models.md).
+#: below a ceiling of 0.005, the epochs planned from the data). Measured on continuum tail 3:
+#: Table I's FK on Table I's schedule validated at 0.025 against a pressure FIR start's
+#: 0.034, Table I's sizes with that linear path and the auto schedule at 0.026 (it overfits:
+#: train 0.016), this net at 0.012 by its 5th epoch. The ceiling: at 0.01 (where the range
+#: test found no divergence) the FK of chain tail 22 validated at 0.0137 in its 6th epoch,
+#: over 3x its ridge start's 0.0044, and on continuum tails 3, 7 and chain tails 21, 22 it
+#: tested worse than at 0.005 on 7 of the 8 axes, by up to 10 %. Earlier, on twin tails
+#: with hysteresis ×2.2 and ×2.5, as test RMSE over the FIR's (Y/Z): Table I's LSTM
+#: 0.83/0.77, with the play front end 0.66–0.73, with the linear path too 0.16–0.18. The IK
+#: family and P-comp keep Table I's sizes and schedule: neither the front end nor the linear
+#: path moved IK off its FIR. What moved the IK family is its loss: a 2-D tip shows two of
+#: the 10 pressure directions, and weighting the error along the other eight by
+#: `UNSEEN_WEIGHT` took the tip error of the IK's pressures through the FK from 6.5 to 3.6 mm
+#: on the paper's 18 twin sets, its pressure RMSE staying at the floor (docs/models.md).
 UNSEEN_WEIGHT = 0.1
-RESIDUAL = NetSpec(64, 64, 0.01, dropout=0.0, play=PLAY_STD, taps=32, schedule="auto")
+RESIDUAL = NetSpec(64, 64, 0.005, dropout=0.0, play=PLAY_STD, taps=32, schedule="auto")
 #: The estimator's data has the slow paths sets too, and more passes help it: on 18 paper +
 #: 9 paths sets of continuum tails 3 and 7, test RMSE over the FIR's 0.67 / 0.41 and
 #: 0.58 / 0.41 with 2e6 ticks, 0.66 / 0.37 and 0.58 / 0.37 with 4e6.
