@@ -39,23 +39,35 @@ SPIN_S = 300e-6
 LATENESS_KEPT = 100_000
 
 
+def _touched(n: int) -> np.ndarray:
+    """Zeros written at allocation: ``np.zeros`` maps pages lazily, so a ring filled over
+    33 minutes would add its 800 kB to RSS during the run instead of at start."""
+    return np.full(n, 0.0)
+
+
 @dataclass
 class LoopStats:
     """Deadline-loop figures, written by the loop thread, read by telemetry and benchmarks.
 
     Lateness goes into a preallocated ring, so the tick allocates nothing for it and the
     memory is the same after a minute and after a month (a deque of floats grew by 3.2 MB
-    until it was full: the soak's RSS growth).
+    until it was full: the soak's RSS growth). The percentiles are taken in a scratch
+    buffer of the ring's size, not in temporaries that grow with the ring while it fills:
+    those moved the heap's high-water mark up with every status reply for 33 minutes.
     """
 
     overruns: int = 0
     skipped: int = 0
     streak: int = 0
-    lateness_s: np.ndarray = field(default_factory=lambda: np.zeros(LATENESS_KEPT))
+    lateness_s: np.ndarray = field(default_factory=lambda: _touched(LATENESS_KEPT))
     samples: int = 0
     last_lateness_s: float = 0.0
     max_lateness_s: float = 0.0
     cpu_s: float = 0.0
+    _scratch: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self._scratch = _touched(len(self.lateness_s))
 
     def add_lateness(self, late: float) -> None:
         self.lateness_s[self.samples % len(self.lateness_s)] = late
@@ -72,11 +84,14 @@ class LoopStats:
         return np.concatenate((ring[i:], ring[:i]))
 
     def lateness_us(self) -> dict[str, float]:
-        lat = self.recent_lateness_s() * 1e6
-        if not lat.size:
+        """p50, p99 and max of the kept lateness (order does not matter to them)."""
+        n = min(self.samples, len(self.lateness_s))
+        if not n:
             return {"p50": math.nan, "p99": math.nan, "max": math.nan}
-        p50, p99 = np.percentile(lat, [50, 99])
-        return {"p50": float(p50), "p99": float(p99), "max": float(lat.max())}
+        work = self._scratch[:n]
+        np.copyto(work, self.lateness_s[:n])
+        p50, p99 = np.percentile(work, [50, 99], overwrite_input=True)
+        return {"p50": float(p50) * 1e6, "p99": float(p99) * 1e6, "max": float(work.max()) * 1e6}
 
 
 class DeadlineLoop:

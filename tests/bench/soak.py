@@ -27,7 +27,7 @@ overruns and the longest overrun streak, RSS as a slope after ``--warmup-min`` (
 over a sample every 10 s), the collector's figures, drops by reason, HOLD/SAFE transitions with
 reasons, gaps bridged, telemetry frames and how complete the recording is, and every tick that
 started more than 5 ms late with what the host and the daemon's threads were doing then
-(`host_probe`). ``--tracemalloc`` adds the Python heap's growth after the warm-up, by line.
+(`host_probe`). ``--tracemalloc`` adds the Python heap's growth after the warm-up, by traceback.
 A benchmark, not a CI test: it asserts nothing.
 """
 
@@ -261,6 +261,14 @@ class TimedStream:
         probe.wrap(self, "flush", "log write")
 
 
+def heap_line(stat: tracemalloc.StatisticDiff) -> str:
+    """One allocation site's growth, with the five innermost frames of its traceback."""
+    frames = " <- ".join(
+        f"{f.filename.split('site-packages/')[-1]}:{f.lineno}" for f in stat.traceback[:5]
+    )
+    return f"{stat.size_diff / 1e3:+.1f} kB in {stat.count_diff:+d} blocks: {frames}"
+
+
 def gen2_types() -> Counter[str]:
     """The collector's oldest generation by type: what a growing gen2 count is made of."""
     return Counter(type(o).__name__ for o in gc.get_objects(generation=2))
@@ -340,17 +348,19 @@ def soak(minutes: float, seed: int, out: Path, warmup_min: float, trace: bool) -
                     heap["start"] = tracemalloc.take_snapshot()
             if now >= next_report:
                 next_report += 60.0
-                lat = runtime.lateness[: daemon.ticks] * 1e6
+                # The daemon's own bounded figure: a percentile over the whole run so far
+                # would grow the heap's high-water mark by ~6 MB/h (what the slope measured).
+                p99 = daemon.loop.lateness_us()["p99"]
                 print(
                     f"{(now - wall0) / 60:5.1f} min  state {daemon.supervisor.state.name:<4} "
-                    f"ticks {daemon.ticks}  p99 {np.nanpercentile(lat, 99):.0f} µs  "
+                    f"ticks {daemon.ticks}  p99 {p99:.0f} µs  "
                     f"overruns {daemon.loop.overruns}  RSS {rss_mb():.1f} MB  "
                     f"transitions {len(runtime.transitions)}",
                     flush=True,
                 )
         if trace and "start" in heap:
-            growth = tracemalloc.take_snapshot().compare_to(heap["start"], "lineno")
-            heap["top"] = [str(stat) for stat in growth[:12]]
+            growth = tracemalloc.take_snapshot().compare_to(heap["start"], "traceback")
+            heap["top"] = [heap_line(stat) for stat in growth[:15]]
             tracemalloc.stop()
         gen2_end = gen2_types()
         stop.set()
