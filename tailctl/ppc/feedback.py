@@ -148,9 +148,14 @@ class TipFeedback:
         # Plain floats, not numpy: a handful of 3-vector products a tick cost several times
         # less as scalar arithmetic (`tailctl bench ppc`: the feedback's share of the tick).
         # theta, row-major 3 × 2: rows the regressors (c_y, c_z, 1), columns the outputs.
-        self._t = [1.0, 0.0, 0.0, 1.0, 0.0, 0.0]
+        # theta with its covariance (row-major 3 × 3) as one pair, replaced whole on every
+        # update, so another thread (`learned`, the state file's writer) never reads the
+        # theta of one update with the covariance of the next.
         p0 = self.tuning.prior
-        self._cov = [p0, 0.0, 0.0, 0.0, p0, 0.0, 0.0, 0.0, p0]  # row-major 3 × 3
+        self._model: tuple[list[float], list[float]] = (
+            [1.0, 0.0, 0.0, 1.0, 0.0, 0.0],
+            [p0, 0.0, 0.0, 0.0, p0, 0.0, 0.0, 0.0, p0],
+        )
         self._aims: list[tuple[float, float]] = [(0.0, 0.0)] * _HISTORY  # by aim tick
         self._aimed = [-1] * _HISTORY  # which tick each row is for
         self._clipped = [False] * _HISTORY
@@ -161,7 +166,7 @@ class TipFeedback:
         self._mocap_last = (0.0, 0.0)
         self._offset = (0.0, 0.0)  # mocap − estimate, for the hand-over
         # A `Learned` to take up at the next reset, as the lists and tuple the tick reads.
-        self._restore: tuple[list[float], list[float], tuple[float, float]] | None = None
+        self._restore: tuple[tuple[list[float], list[float]], tuple[float, float]] | None = None
 
     # ------------------------------------------------------------------ aiming
 
@@ -178,30 +183,28 @@ class TipFeedback:
         return "mocap" if fresh else "estimate"
 
     def learned(self) -> Learned:
-        """What is learned of the tail now. Safe from another thread: the tick replaces these
-        lists and the tuple on every update, never changes one in place."""
-        return Learned(tuple(self._t), tuple(self._cov), self._offset)
+        """What is learned of the tail now. Safe from another thread: the tick replaces the
+        model pair and the offset tuple on every update, never changes one in place."""
+        theta, cov = self._model
+        return Learned(tuple(theta), tuple(cov), self._offset)
 
     def restore(self, learned: Learned) -> None:
         """Go on from ``learned`` (checked by `implausible`) instead of the identity; only
         while no tick runs (before the loop starts)."""
-        self._t, self._cov, self._offset = (
-            list(learned.theta),
-            list(learned.cov),
-            learned.handover_mm,
-        )
+        self._model = (list(learned.theta), list(learned.cov))
+        self._offset = learned.handover_mm
 
     def restore_at_reset(self, learned: Learned) -> None:
         """`restore` at the next `reset` (the daemon resets on resume), from another thread:
         the model never changes under a path in flight."""
-        self._restore = (list(learned.theta), list(learned.cov), learned.handover_mm)
+        self._restore = ((list(learned.theta), list(learned.cov)), learned.handover_mm)
 
     def reset(self) -> None:
         """A pause or a gap: the aims no longer continue; what was learned of the tail stays
         (or what `restore_at_reset` handed over replaces it), what was learned of the path (the
         lap corrections) does not."""
         if self._restore is not None:
-            (self._t, self._cov, self._offset), self._restore = self._restore, None
+            (self._model, self._offset), self._restore = self._restore, None
         self._aimed = [-1] * _HISTORY
         self._est_tick = [-1] * _HISTORY
         if self.laps is not None:
@@ -217,7 +220,7 @@ class TipFeedback:
         cy, cz = ty, tz
         if self.source != "off":
             # theta rows are the regressors (c_y, c_z, 1), its columns the outputs (y, z).
-            a00, a10, a01, a11, o0, o1 = self._t
+            a00, a10, a01, a11, o0, o1 = self._model[0]
             ry, rz = ty - o0 * _SCALE, tz - o1 * _SCALE
             det = a00 * a11 - a01 * a10
             if det > 0.1:  # an inversion that would amplify tenfold is not trusted
@@ -292,13 +295,13 @@ class TipFeedback:
         if self._aimed[row] != tick or self._clipped[row]:
             return  # no aim for that tick (a gap, too long ago), or one the tail could not follow
         f0, f1 = self._aims[row]  # the regressor is (f0, f1, 1)
-        c = self._cov
+        t, c = self._model
         k0 = c[0] * f0 + c[1] * f1 + c[2]  # cov · phi
         k1 = c[3] * f0 + c[4] * f1 + c[5]
         k2 = c[6] * f0 + c[7] * f1 + c[8]
         inv = 1.0 / (self.tuning.noise + f0 * k0 + f1 * k1 + k2)
         g0, g1, g2 = k0 * inv, k1 * inv, k2 * inv  # the gain
-        t00, t01, t10, t11, t20, t21 = self._t
+        t00, t01, t10, t11, t20, t21 = t
         ey = y / _SCALE - (f0 * t00 + f1 * t10 + t20)
         ez = z / _SCALE - (f0 * t01 + f1 * t11 + t21)
         # The update, then towards the prior: A ← A + leak (I − A), the offsets towards zero.
@@ -330,9 +333,8 @@ class TipFeedback:
             edge = -cross if a01 < 0.0 else cross
             b1 += (a01 - edge) * f0
             a01 = edge
-        self._t = [a00, a01, a10, a11, b0, b1]
         q = self.tuning.process
-        self._cov = [
+        cov = [
             c[0] - g0 * k0 + q,
             c[1] - g0 * k1,
             c[2] - g0 * k2,
@@ -343,10 +345,11 @@ class TipFeedback:
             c[7] - g2 * k1,
             c[8] - g2 * k2 + q,
         ]
+        self._model = ([a00, a01, a10, a11, b0, b1], cov)
 
     def figures(self) -> dict[str, object]:
         """For `tailctl status`: the model and the mocap counts."""
-        t00, t01, t10, t11, t20, t21 = self._t
+        t00, t01, t10, t11, t20, t21 = self._model[0]
         return {
             "gain": [[round(t00, 3), round(t10, 3)], [round(t01, 3), round(t11, 3)]],
             "offset_mm": [round(t20 * _SCALE, 2), round(t21 * _SCALE, 2)],
