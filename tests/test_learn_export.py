@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -74,6 +76,47 @@ def test_streaming_onnx_equals_sequence_onnx_over_a_sequence(exported):
     seq = ex._session(out / "fk.seq.onnx")
     stateless = np.concatenate([ex.run_sequence(seq, row[None], hidden) for row in x_test])
     assert np.max(np.abs(stateless - whole)) > 1e-2
+
+
+_RUN_SEQUENCE = """
+import sys
+import numpy as np
+import onnxruntime as ort
+so = ort.SessionOptions()
+so.log_severity_level = 2  # warnings and above: onnxruntime's default
+sess = ort.InferenceSession(sys.argv[1], so, providers=["CPUExecutionProvider"])
+n = int(sys.argv[2])
+x = np.load(sys.argv[3]).astype(np.float32)[None]
+state = {i.name: np.zeros((1, 1, n), np.float32) for i in sess.get_inputs()[1:]}
+print(sess.run(None, {"x": x, **state})[0].shape)
+"""
+
+
+def test_the_sequence_graph_runs_without_onnxruntime_shape_warnings(exported, tmp_path):
+    """The play front end's Loop once declared its carried output rank 3 while returning
+    [1, P], and onnxruntime printed a `VerifyOutputSizes` warning on every tick of a run."""
+    out, meta, x_test = exported
+    np.save(tmp_path / "x.npy", x_test)
+    args = [str(out / "fk.seq.onnx"), str(meta.state_size), str(tmp_path / "x.npy")]
+    done = subprocess.run(
+        [sys.executable, "-c", _RUN_SEQUENCE, *args], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "(1, 200, 2)"
+    assert "VerifyOutputSizes" not in done.stderr
+    assert "[W:onnxruntime" not in done.stderr
+
+
+def test_the_loop_carried_outputs_are_declared_as_their_inputs(exported):
+    import onnx
+
+    out, _, _ = exported
+    loops = [n for n in onnx.load(str(out / "fk.seq.onnx")).graph.node if n.op_type == "Loop"]
+    assert loops  # the play front end runs as a Loop over the sequence
+    for node in loops:
+        body = next(a.g for a in node.attribute if a.name == "body")
+        for k in range(len(node.input) - 2):
+            assert body.output[1 + k].type == body.input[2 + k].type
 
 
 def test_metadata_describes_the_graph_and_the_runtime_accepts_it(exported):

@@ -81,7 +81,38 @@ def _export(net: SeqNet, path: Path, steps: int | None) -> None:
     model = onnx.load(str(path))
     for value in model.graph.output[1:]:
         value.type.tensor_type.shape.dim[2].dim_value = net.state_size
+    _carried_shapes(model.graph)
     onnx.save(model, str(path))
+
+
+def _carried_shapes(graph: onnx.GraphProto) -> int:
+    """Declare each Loop body's carried outputs with the shape of its carried inputs.
+
+    The legacy exporter gives the play operators' carried ``z`` of a full-sequence graph a
+    rank-3 shape of unknowns while each iteration returns [1, P], and onnxruntime then warns
+    (``VerifyOutputSizes``) on every iteration of every run: thousands of lines for a long
+    sequence. A carried value keeps its shape from one iteration to the next, so its input's
+    shape is the right declaration. Returns how many outputs were restated.
+    """
+    fixed = 0
+    for node in graph.node:
+        for attr in node.attribute:
+            if attr.type == onnx.AttributeProto.GRAPH:
+                fixed += _carried_shapes(attr.g)
+        if node.op_type != "Loop":
+            continue
+        body = next(a.g for a in node.attribute if a.name == "body")
+        # Body inputs: iteration, condition, carried…; outputs: condition, carried…, scans.
+        for k in range(len(node.input) - 2):
+            src, dst = body.input[2 + k].type, body.output[1 + k].type
+            if not (src.HasField("tensor_type") and dst.HasField("tensor_type")):
+                continue
+            if src.tensor_type.HasField("shape"):
+                dst.tensor_type.shape.CopyFrom(src.tensor_type.shape)
+            else:
+                dst.tensor_type.ClearField("shape")
+            fixed += 1
+    return fixed
 
 
 def _session(path: Path) -> ort.InferenceSession:
