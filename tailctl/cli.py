@@ -37,6 +37,7 @@ COMMAND_MODULES = (
     "tailctl.commands.sim",
     "tailctl.commands.net",
     "tailctl.commands.viz",
+    "tailctl.commands.commission",
 )
 
 

@@ -18,7 +18,7 @@ import pytest
 PACKAGE = Path(__file__).resolve().parents[1] / "tailctl"
 RUNTIME = ("config", "schema", "hal", "control", "net", "telemetry", "daemon", "ppc", "deploy")
 TOOLS = ("bench", "checks")
-OFFLINE = ("sim", "learn", "evaluation", "checks.twin_bench")
+OFFLINE = ("sim", "learn", "evaluation", "checks.twin_bench", "commission")
 FRONT = ("cli", "commands", "__main__")
 HEAVY = ("torch", "mujoco", "numba", "matplotlib")
 MAX_LINES = 500
