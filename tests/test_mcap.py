@@ -187,7 +187,7 @@ def test_writer_never_overwrites(tmp_path: Path) -> None:
 
 def test_the_writers_memory_does_not_grow_with_the_chunks(tmp_path: Path) -> None:
     """The chunk indexes wait on disk: 2,000 more chunks (half an hour of a recording) cost
-    the writer no memory, and the summary still indexes every chunk."""
+    the writer no memory, nor does closing, and the summary still indexes every chunk."""
     import tracemalloc
 
     writer = McapWriter(tmp_path / "long.mcap", CHANNELS, "test", durable=False)
@@ -198,9 +198,14 @@ def test_the_writers_memory_does_not_grow_with_the_chunks(tmp_path: Path) -> Non
     for k in range(100, 2100):
         writer.write_chunk(_chunk(k))
     grown = tracemalloc.get_traced_memory()[0] - before
-    tracemalloc.stop()
+    spilled = writer._chunk_indexes.tell()
+    tracemalloc.reset_peak()
     writer.close()
+    close_peak = tracemalloc.get_traced_memory()[1] - before
+    tracemalloc.stop()
     assert grown < 8_000  # in memory, 2,000 chunk indexes were ≈ 250 kB
+    # Closing copies them in blocks: read whole and joined, closing took ≈ 3× their size.
+    assert spilled > 150_000 and close_peak < 100_000, (spilled, close_peak)
     with open(tmp_path / "long.mcap", "rb") as f:
         summary = SeekingReader(f).get_summary()
     assert summary is not None and len(summary.chunk_indexes) == 2100

@@ -40,6 +40,7 @@ OP_METADATA, OP_METADATA_INDEX, OP_SUMMARY_OFFSET, OP_DATA_END = 0x0C, 0x0D, 0x0
 _RECORD = struct.Struct("<BQ")
 _MESSAGE = struct.Struct("<HIQQ")
 _CHUNK_HEAD = struct.Struct("<QQQI")  # start, end, uncompressed size, uncompressed CRC
+_COPY_BLOCK = 1 << 15  # bytes of spilled chunk indexes copied at a time by `close`
 
 #: Per channel id: ``(log time ns, offset of the Message record in the chunk's records)``.
 ChunkEntries = Mapping[int, list[tuple[int, int]]]
@@ -245,7 +246,12 @@ class McapWriter:
         self._commit()
 
     def close(self) -> None:
-        """DataEnd, the summary section, its offsets and the Footer: the file is indexed."""
+        """DataEnd, the summary section, its offsets and the Footer: the file is indexed.
+
+        The chunk indexes are copied from their spill file in blocks: a recording of a week
+        has 600,000 of them (≈ 90 MB), and even an hour's ≈ 0.5 MB, joined into one string
+        and copied twice on the way out, raised the heap's high-water mark by ≈ 1.7 MB at
+        every new segment."""
         if self.closed:
             return
         self.closed = True
@@ -261,28 +267,38 @@ class McapWriter:
             self._start or 0,
             self._end,
         )
-        self._chunk_indexes.seek(0)
-        chunk_indexes = self._chunk_indexes.read()
-        self._chunk_indexes.close()
-        groups = {
+        spill = self._chunk_indexes
+        spilled = spill.tell()
+        groups: dict[int, list[bytes] | None] = {
             OP_SCHEMA: list(self._schemas.values()),
             OP_CHANNEL: list(self._channels.values()),
             OP_STATISTICS: [record(OP_STATISTICS, stats + _counts(self.counts))],
-            OP_CHUNK_INDEX: [chunk_indexes] if chunk_indexes else [],
+            OP_CHUNK_INDEX: None if spilled else [],  # None: the spill file's contents
             **self._indexes,
         }
-        summary_start = pos = self._offset
-        parts, offsets = [], []
+        summary_start = self._offset
+        crc = 0  # the Footer's: of the summary, its offsets and the Footer's head
+        offsets = []
         for opcode, records in groups.items():
-            if records:
+            at = self._offset
+            if records is None:
+                spill.seek(0)
+                while block := spill.read(_COPY_BLOCK):
+                    self._write(block)
+                    crc = zlib.crc32(block, crc)
+            elif records:
                 data = b"".join(records)
-                parts.append(data)
-                group = struct.pack("<BQQ", opcode, pos, len(data))
-                offsets.append(record(OP_SUMMARY_OFFSET, group))
-                pos += len(data)
-        footer_head = _RECORD.pack(OP_FOOTER, 20) + struct.pack("<QQ", summary_start, pos)
-        tail = b"".join([*parts, *offsets, footer_head])
-        self._write(tail + struct.pack("<I", zlib.crc32(tail)) + MAGIC)
+                self._write(data)
+                crc = zlib.crc32(data, crc)
+            else:
+                continue
+            group = struct.pack("<BQQ", opcode, at, self._offset - at)
+            offsets.append(record(OP_SUMMARY_OFFSET, group))
+        spill.close()
+        footer_head = _RECORD.pack(OP_FOOTER, 20) + struct.pack("<QQ", summary_start, self._offset)
+        rest = b"".join([*offsets, footer_head])
+        crc = zlib.crc32(rest, crc)
+        self._write(rest + struct.pack("<I", crc) + MAGIC)
         self._f.flush()
         os.fsync(self._f.fileno())
         if self._owned:
