@@ -274,7 +274,14 @@ def gen2_types() -> Counter[str]:
     return Counter(type(o).__name__ for o in gc.get_objects(generation=2))
 
 
-def soak(minutes: float, seed: int, out: Path, warmup_min: float, trace: bool) -> dict[str, Any]:
+def soak(
+    minutes: float,
+    seed: int,
+    out: Path,
+    warmup_min: float,
+    trace: bool,
+    segment_min: float | None = None,
+) -> dict[str, Any]:
     import dataclasses
 
     cfg = with_backend(load(None), "mock")
@@ -282,7 +289,12 @@ def soak(minutes: float, seed: int, out: Path, warmup_min: float, trace: bool) -
         cfg,
         net=dataclasses.replace(cfg.net, bind="127.0.0.1", port=0),
         viz=dataclasses.replace(cfg.viz, enabled=True, bind="127.0.0.1", port=0),
-        recorder=dataclasses.replace(cfg.recorder, enabled=True, dir=str(out)),
+        recorder=dataclasses.replace(
+            cfg.recorder,
+            enabled=True,
+            dir=str(out),
+            segment_min=cfg.recorder.segment_min if segment_min is None else segment_min,
+        ),
     )
     seconds = minutes * 60.0
     warmup_s = min(warmup_min * 60.0, seconds / 2)
@@ -480,12 +492,20 @@ def main() -> int:
     parser.add_argument(
         "--tracemalloc", action="store_true", help="also the Python heap's growth (slower)"
     )
+    parser.add_argument(
+        "--segment-min",
+        type=float,
+        default=None,
+        help="recorder.segment_min (default the service's): shorter, to see several new segments",
+    )
     parser.add_argument("--json", action="store_true", help="the figures as one JSON object")
     args = parser.parse_args()
     logs.configure("warning", "json")
     with tempfile.TemporaryDirectory(prefix="tailctl-soak-") as tmp:
         out = args.out or Path(tmp) / "recordings"
-        figures = soak(args.minutes, args.seed, out, args.warmup_min, args.tracemalloc)
+        figures = soak(
+            args.minutes, args.seed, out, args.warmup_min, args.tracemalloc, args.segment_min
+        )
     logs.flush()
     if args.json:
         print(json.dumps(figures))
