@@ -117,6 +117,55 @@ def test_sigterm_shuts_every_valve_and_exits_zero():
     assert interlock_violations(cfg, buses) == 0
 
 
+def test_a_cancelled_runtime_shuts_every_valve_and_returns():
+    """The program around the daemon unwinds (its main coroutine failed, asyncio cancels the
+    rest): the tick still trips SAFE and ends, instead of the runtime waiting for it forever."""
+    cfg = local_cfg()
+    buses = mock_buses(cfg)
+    runtime = Runtime(cfg, open_hardware(cfg, buses), notifier=Notifier({}))
+    opened: list[int] = []
+
+    async def program() -> None:
+        task = asyncio.ensure_future(runtime.run())
+        while runtime.publisher is None:
+            await asyncio.sleep(0.005)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.sendto(encode_command(Command.RESUME, 1, 0), runtime.server.address)
+            for seq in range(2, 30):
+                rows = np.full((1, 10), 150.0)
+                sock.sendto(encode_samples(Kind.PRESSURE, rows, seq, 0), runtime.server.address)
+                await asyncio.sleep(0.01)
+        opened.append(runtime.daemon.hw.valves.bits)
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await asyncio.wait_for(task, timeout=10.0)
+
+    # A watchdog unsticks a runtime that would hang, so this test fails instead of hanging.
+    returned = threading.Event()
+    hung: list[bool] = []
+
+    def watchdog() -> None:
+        if not returned.wait(30.0):
+            hung.append(True)
+            runtime.daemon.inputs.request_stop("watchdog")
+
+    dog = threading.Thread(target=watchdog, daemon=True)
+    dog.start()
+    try:
+        asyncio.run(program())
+    finally:
+        returned.set()
+        dog.join()
+        runtime.daemon.hw.close()
+    assert not hung, "the cancelled runtime never returned"
+    assert opened[0] == (1 << 10) - 1
+    assert not runtime.loop_thread.thread.is_alive()
+    assert runtime.daemon.supervisor.state is State.SAFE
+    assert runtime.daemon.supervisor.reason == "runtime cancelled"
+    assert all_shut(cfg, buses)
+    assert interlock_violations(cfg, buses) == 0
+
+
 def _mutate(rng: np.random.Generator, data: bytes) -> bytes:
     b = bytearray(data)
     op = rng.integers(5)

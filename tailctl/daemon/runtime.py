@@ -310,6 +310,9 @@ class Runtime:
         try:
             await self._done.wait()
         finally:
+            # Cancelled (the program around us is unwinding): the tick must still shut the
+            # valves and end, or the join below waits for a loop that never stops.
+            self.daemon.inputs.request_stop("runtime cancelled")
             for sig in (signal.SIGTERM, signal.SIGINT):
                 self._aio.remove_signal_handler(sig)
             if saver is not None:
