@@ -1,4 +1,4 @@
-"""`tailctl commission` on the twin, on a reduced budget (2 sets of 20 s, one epoch a net).
+"""`tailctl commission` on the twin, on a reduced budget (2 sets of 60 s, one epoch a net).
 
 One uninterrupted run is the reference; runs killed with SIGKILL during recording and during
 training, then rerun, must end with the same recordings and the same exported model bytes.
@@ -41,7 +41,7 @@ FAST = [
     "--sets",
     "2",
     "--cycles",
-    "20",
+    "60",
     "--leak-seconds",
     "1",
     "--threads",
@@ -81,16 +81,20 @@ def _seed(reference: Path, folder: Path, done: list[str]) -> None:
         shutil.copytree(reference / name, folder / name)
 
 
-def _kill_when(folder: Path, ready: Callable[[], bool], *extra: str) -> None:
+def _kill_when(
+    folder: Path, ready: Callable[[], bool], *extra: str, sig: int = signal.SIGKILL
+) -> tuple[int, str]:
+    """Start the command, send ``sig`` once ``ready()``; its exit code and stderr."""
     argv = _argv(folder, *extra)
-    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
     while not ready():
         assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
         assert time.monotonic() < deadline
         time.sleep(0.02)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    return proc.returncode, err
 
 
 def _onnx(models: Path) -> dict[str, bytes]:
@@ -112,11 +116,16 @@ def test_a_full_run_writes_every_stage_and_the_report(reference: Path) -> None:
         assert marker["stage"] == name and marker["commands"] and marker["wall_s"] >= 0
     assert not list(reference.glob(".*.partial"))
     record = json.loads((reference / "record" / "done").read_text())["commands"][0]
-    assert record.startswith("tailctl record --protocol paper --sets 2 --cycles 20 ")
+    assert record.startswith("tailctl record --protocol paper --sets 2 --cycles 60 ")
     assert "--sim --plant chain --tail 21" in record
     models = reference / "estimator" / "models"
     assert load_models(models).why_not("ppc-ahead") is None
+    for name in ("fk", "estimator"):
+        meta = json.loads((models / f"{name}.json").read_text())
+        assert np.isfinite(list(meta["test_rmse"].values())).all()
+        assert np.isfinite(list(meta["baseline"]["test_rmse"].values())).all()
     report = (reference / "report.md").read_text()
+    assert "| fk | y_mm |" in report and "| estimator | z_mm |" in report
     last = report.rstrip().splitlines()[-1]
     assert last.startswith(f"Deploy with `ppc.models_dir: {models}`")
     assert "figures met their threshold" in last
@@ -161,6 +170,24 @@ def test_sigkill_while_recording_then_the_rerun_ends_as_an_uninterrupted_run(
         return dataset.from_recordings(sets, 1, "auto").fingerprint()
 
     assert recorded(folder) == recorded(reference)
+
+
+def test_sigterm_while_recording_stops_cleanly_and_says_how_to_go_on(
+    reference: Path, tmp_path: Path
+) -> None:
+    folder = tmp_path / "stopped"
+    _seed(reference, folder, ["precheck"])
+    work = folder / ".record.partial"
+    code, err = _kill_when(
+        folder, lambda: (work / "set-00").is_dir(), "--until", "record", sig=signal.SIGTERM
+    )
+    assert code == 130
+    assert err.strip().splitlines()[-1] == (
+        f"tailctl commission: interrupted in record; valves off, {folder.resolve()} consistent: "
+        "run the same command again to continue"
+    )
+    assert not (folder / "record").exists() and (work / "set-00").is_dir()
+    assert not (work / "set-01").exists()
 
 
 def test_sigkill_while_training_then_the_rerun_ends_as_an_uninterrupted_run(
@@ -235,7 +262,7 @@ def test_a_full_disk_is_refused_before_anything_moves(
     monkeypatch.setattr(run.shutil, "disk_usage", lambda _path: full)
     assert cli.main(["commission", str(tmp_path / "c"), *FAST]) == 1
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "10 MB free, commissioning 2 sets needs about 216 MB" in err[0]
+    assert len(err) == 1 and "10 MB free, commissioning 2 sets needs about 220 MB" in err[0]
     assert not (tmp_path / "c").exists()
 
 

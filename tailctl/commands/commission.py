@@ -66,8 +66,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         "--from",
         dest="start_from",
         metavar="DIR",
-        help="fine-tune these models instead (default: the shipped ones below 9 sets, else "
-        "new nets)",
+        help="fine-tune these models, or 'none' for new nets (default: the shipped models "
+        "below 9 sets, else new nets)",
     )
     p.add_argument("--mocap-latency", type=float, metavar="MS", help="the camera's latency")
     p.add_argument(

@@ -38,9 +38,9 @@ NEEDS: dict[str, tuple[str, ...]] = {
     "verify": ("sim",),
 }
 EXTRA_MODULES = {"sim": ("mujoco", "numba"), "train": ("torch",)}
-#: Disk a recorded set takes (measured: about 1 MB; a margin for the live rate), and the
-#: run's data sets, checkpoints and models.
-SET_MB = 4.0
+#: Disk a set of 60 cycles takes (measured on the twin: 4.4 MB), and a margin for the data
+#: sets, checkpoints and models (measured: under 60 MB for 18 + 18 sets).
+SET_MB = 5.0
 FIXED_MB = 200.0
 
 
@@ -53,7 +53,7 @@ def identity(args: argparse.Namespace, cfg: Config) -> dict[str, Any]:
         "sets": args.sets,
         "cycles": args.cycles,
         "seed": args.seed,
-        "from": args.start_from or ("shipped" if stages.start_from(args) else "new nets"),
+        "from": ("new nets" if stages.start_from(args) is None else args.start_from or "shipped"),
         "leak_seconds": args.leak_seconds,
         "speed_mm_s": args.speed,
         "loops": args.loops,
@@ -77,7 +77,7 @@ def _missing(stage: str, sim: bool) -> tuple[str, list[str]] | None:
 
 
 def _free_space(root: Path, args: argparse.Namespace) -> None:
-    need_mb = 2 * args.sets * SET_MB + FIXED_MB
+    need_mb = 2 * args.sets * SET_MB * args.cycles / 60 + FIXED_MB
     probe = root if root.exists() else next(p for p in root.parents if p.exists())
     free_mb = shutil.disk_usage(probe).free / 1e6
     if free_mb < need_mb:

@@ -81,7 +81,9 @@ def test_sets(args: argparse.Namespace) -> int:
 
 
 def start_from(args: argparse.Namespace) -> str | None:
-    """The models ``train all`` fine-tunes, or None to train new ones."""
+    """The models ``train all`` fine-tunes, or None to train new ones (``--from none``)."""
+    if args.start_from == "none":
+        return None
     if args.start_from:
         return str(args.start_from)
     return str(models_dir(None)) if args.sets < FINE_TUNE_BELOW else None
