@@ -39,7 +39,7 @@ NEEDS: dict[str, tuple[str, ...]] = {
 }
 EXTRA_MODULES = {"sim": ("mujoco", "numba"), "train": ("torch",)}
 #: Disk a set of 60 cycles takes (measured on the twin: 4.4 MB), and a margin for the data
-#: sets, checkpoints and models (measured: under 60 MB for 18 + 18 sets).
+#: sets, checkpoints and models (measured: 23 MB for 18 + 18 sets).
 SET_MB = 5.0
 FIXED_MB = 200.0
 
