@@ -57,8 +57,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         "--sets",
         type=int,
         default=18,
-        help="paper-protocol sets, and as many paths sets (default 18; fewer than 9 "
-        "fine-tune the shipped models: docs/commissioning.md has the trade-off)",
+        help="paper-protocol sets, and as many paths sets (default 18; docs/commissioning.md "
+        "has the trade-off)",
     )
     p.add_argument("--cycles", type=int, default=60, help="1 s cycles per set (default 60)")
     p.add_argument("--seed", type=int, default=0, help="protocol and training seed")
@@ -66,8 +66,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         "--from",
         dest="start_from",
         metavar="DIR",
-        help="fine-tune these models, or 'none' for new nets (default: the shipped models "
-        "below 9 sets, else new nets)",
+        help="fine-tune these models ('shipped': the package's) instead of training new nets",
     )
     p.add_argument("--mocap-latency", type=float, metavar="MS", help="the camera's latency")
     p.add_argument(

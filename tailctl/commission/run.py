@@ -53,7 +53,7 @@ def identity(args: argparse.Namespace, cfg: Config) -> dict[str, Any]:
         "sets": args.sets,
         "cycles": args.cycles,
         "seed": args.seed,
-        "from": ("new nets" if stages.start_from(args) is None else args.start_from or "shipped"),
+        "from": args.start_from or "new nets",
         "leak_seconds": args.leak_seconds,
         "speed_mm_s": args.speed,
         "loops": args.loops,

@@ -17,9 +17,6 @@ from tailctl.ppc.models import models_dir
 
 #: Stage folders, in the order they run.
 ORDER = ("precheck", "record", "train", "paths", "estimator", "verify")
-#: Fewer paper-protocol sets than this fine-tune the shipped models (``train all --from``)
-#: instead of training new ones: measured in docs/commissioning.md.
-FINE_TUNE_BELOW = 9
 #: The nets `train all` trains and exports (fk, estimator, ik, ikp, ik_gru, pcomp).
 TRAIN_ALL_NETS = 6
 #: Options passed through to both ``train`` runs when given.
@@ -81,12 +78,13 @@ def test_sets(args: argparse.Namespace) -> int:
 
 
 def start_from(args: argparse.Namespace) -> str | None:
-    """The models ``train all`` fine-tunes, or None to train new ones (``--from none``)."""
-    if args.start_from == "none":
-        return None
-    if args.start_from:
-        return str(args.start_from)
-    return str(models_dir(None)) if args.sets < FINE_TUNE_BELOW else None
+    """The models ``train all`` fine-tunes (``--from DIR``, ``--from shipped``), or None:
+    new nets, whatever the set count. On a tail unlike the twin, new nets from 3 sets beat
+    the shipped ones fine-tuned on them (docs/commissioning.md), and the default recipe's
+    FK and estimator start at their ridge FIR, so they are never worse than it."""
+    if args.start_from == "shipped":
+        return str(models_dir(None))
+    return None if args.start_from is None else str(args.start_from)
 
 
 def _budgets(args: argparse.Namespace) -> list[str]:
