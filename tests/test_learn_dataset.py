@@ -52,6 +52,19 @@ def test_resample_puts_mocap_on_the_pressure_time_base():
     assert np.max(np.abs(late["tip"] - tip_at(late["t"]))) > 2.0
 
 
+@pytest.mark.parametrize("t0", [0.0, 0.37, 1234.5678])
+def test_the_last_row_is_finite_when_tick_times_are_sums_of_periods(t0):
+    """The recorder's tick times accumulate the period; the grid multiplies it. The last
+    grid point used to land past the last tick by a rounding error and interpolate to NaN
+    (250-tick sets from t0 = 0 and 0.37 did)."""
+    n = 250
+    t = t0 + np.cumsum(np.r_[0.0, np.full(n - 1, 0.02)])
+    mocap_t = np.linspace(t0 - 0.05, t[-1] + 0.05, 3 * n)
+    out = sync.resample(t, np.ones((n, 10)), np.ones((n, 10)), mocap_t, np.zeros((3 * n, 2)), 0.0)
+    assert len(out["t"]) == n and out["t"][-1] <= t[-1]
+    assert np.isfinite(out["kpa"]).all() and np.isfinite(out["tip"]).all()
+
+
 def test_failed_reads_and_lost_markers_are_bridged():
     rng = np.random.default_rng(4)
     t, kpa, tip_at = _static_tail(12.0, rng)

@@ -19,8 +19,11 @@ TICK_S = 0.02
 
 
 def uniform_grid(t0: float, t1: float, period_s: float = TICK_S) -> np.ndarray:
+    """``t0, t0 + period, …`` up to ``t1``. The last point may land a rounding error past
+    ``t1`` (tick times are sums of periods, the grid products): it is put back on ``t1``,
+    or interpolating at it gives NaN, a row every later stage chokes on."""
     n = int(np.floor((t1 - t0) / period_s + 1e-9)) + 1
-    return t0 + period_s * np.arange(max(n, 0))
+    return np.minimum(t0 + period_s * np.arange(max(n, 0)), t1)
 
 
 def interp_columns(t_new: np.ndarray, t: np.ndarray, values: np.ndarray) -> np.ndarray:
