@@ -15,16 +15,16 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import threading
-import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from tailctl.config import Config
-from tailctl.control.safety import Command, State
+from tailctl.control.safety import State
 from tailctl.daemon import Runtime, TickRecord
 from tailctl.hal.rig import open_hardware
+from tailctl.learn.acquire import feed_ticks
 from tailctl.ppc.pipeline import pipeline_or_reason
 
 if TYPE_CHECKING:
@@ -36,19 +36,14 @@ class VerifyError(RuntimeError):
 
 
 def _feed(runtime: Runtime, targets: np.ndarray, chunk: int) -> None:
-    daemon, inputs = runtime.daemon, runtime.daemon.inputs
-    while daemon.ticks == 0 and inputs.stop is None:
-        time.sleep(daemon.period / 4)
-    inputs.put_command(Command.RESUME, time.monotonic())
+    """Each tick a TARGET chunk of the next ``chunk`` targets, as a streaming client sends."""
+    inputs = runtime.daemon.inputs
     padded = np.concatenate((targets, np.repeat(targets[-1:], chunk, axis=0)))
-    deadline = time.monotonic()
-    for i in range(len(targets)):
-        if inputs.stop is not None:
-            return
-        inputs.put_targets(padded[i : i + chunk], time.monotonic(), seq=i)
-        deadline += daemon.period
-        time.sleep(max(0.0, deadline - time.monotonic()))
-    inputs.request_stop("path complete")
+
+    def put(i: int, now: float) -> None:
+        inputs.put_targets(padded[i : i + chunk], now, seq=i)
+
+    feed_ticks(runtime, len(targets), put, "path complete")
 
 
 def track(cfg: Config, case: Case, feedback: str) -> Run:

@@ -256,6 +256,10 @@ class Commissioning:
             run_verb(words, log)
         return {"commands": [shlex.join(["tailctl", *w]) for w in commands]}
 
+    def _tail(self) -> str:
+        """The twin tail in `tailctl.evaluation.evaluate.twin_params`' words."""
+        return "default" if self.args.tail is None else f"tail-{self.args.tail}"
+
     def _bench(self) -> Any:
         from tailctl.commission import precheck
 
@@ -263,8 +267,7 @@ class Commissioning:
         if args.sim:
             from tailctl.evaluation.evaluate import twin_params
 
-            tail = "default" if args.tail is None else f"tail-{args.tail}"
-            params = twin_params(tail, args.plant)
+            params = twin_params(self._tail(), args.plant)
             return precheck.SimBench(self.cfg, params, args.seed, args.sim_camera)
         return precheck.live_bench(self.cfg)
 
@@ -312,10 +315,9 @@ class Commissioning:
         if args.sim:
             from tailctl.ppc.pipeline import load_models
 
-            tail = "default" if args.tail is None else f"tail-{args.tail}"
             models = load_models(self.lay.models)
             runs = verify.runs_sim(
-                cfg, models, tail, args.plant, args.speed, args.loops, self._set_fraction
+                cfg, models, self._tail(), args.plant, args.speed, args.loops, self._set_fraction
             )
             how = (
                 "tailctl.evaluation.evaluate.closed_loop (as tailctl eval --sim --models "

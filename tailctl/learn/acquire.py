@@ -191,21 +191,31 @@ def record_set_live(
     return final
 
 
-def _feed(runtime: Runtime, schedule: Schedule, progress: Progress | None) -> None:
-    """Set-points on absolute deadlines, one per tick, then stop the daemon."""
+def feed_ticks(runtime: Runtime, ticks: int, put: Callable[[int, float], None], done: str) -> None:
+    """Resume the daemon, then ``put(i, now)`` one row a tick on absolute deadlines, then
+    stop it with ``done``; a stop from elsewhere (SIGINT, a fault) ends the feed early."""
     daemon, inputs = runtime.daemon, runtime.daemon.inputs
     while daemon.ticks == 0 and inputs.stop is None:
         time.sleep(daemon.period / 4)
     inputs.put_command(Command.RESUME, time.monotonic())
     deadline = time.monotonic()
-    n = schedule.ticks
-    every = max(1, n // 20)
-    for i in range(n):
-        if inputs.stop is not None:  # SIGINT or a fault: leave the set incomplete
+    for i in range(ticks):
+        if inputs.stop is not None:  # leave the run incomplete
             return
-        inputs.put_pressure(schedule.setpoints[i], time.monotonic())
-        if progress is not None and (i + 1) % every == 0:
-            progress(i + 1, n)
+        put(i, time.monotonic())
         deadline += daemon.period
         time.sleep(max(0.0, deadline - time.monotonic()))
-    inputs.request_stop("set complete")
+    inputs.request_stop(done)
+
+
+def _feed(runtime: Runtime, schedule: Schedule, progress: Progress | None) -> None:
+    """The schedule's set-points, one per tick."""
+    inputs, n = runtime.daemon.inputs, schedule.ticks
+    every = max(1, n // 20)
+
+    def put(i: int, now: float) -> None:
+        inputs.put_pressure(schedule.setpoints[i], now)
+        if progress is not None and (i + 1) % every == 0:
+            progress(i + 1, n)
+
+    feed_ticks(runtime, n, put, "set complete")
