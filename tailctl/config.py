@@ -146,8 +146,9 @@ class ControlConfig:
     rate_hz: float = span(1.0, 500.0, "Hz", default=50.0)
     deadband_kpa: float = span(0.0, 50.0, "kPa", default=1.5)
     min_dwell_ms: float = span(0.0, 1_000.0, "ms", default=20.0)
-    # The tick thread alone runs SCHED_FIFO at this priority (0 = off): on a busy machine the
-    # normal scheduler delays a wake-up by up to its 24 ms latency target. Allowed by root,
+    # The tick thread runs SCHED_FIFO at this priority (0 = off): on a busy machine the
+    # normal scheduler delays a wake-up by up to its 24 ms latency target. The threads that
+    # share the GIL with it run FIFO 1, so none is preempted holding it. Allowed by root,
     # CAP_SYS_NICE or RLIMIT_RTPRIO (the unit's LimitRTPRIO); refused → a warning, no FIFO.
     realtime_priority: int = span(0, 99, "priority", default=50)
 

@@ -20,6 +20,7 @@ from tailctl.cli import main
 from tailctl.config import Config, ConfigError, load, with_backend
 from tailctl.control.safety import State
 from tailctl.daemon import Runtime
+from tailctl.daemon.realtime import SHARED_PRIORITY, share_realtime
 from tailctl.hal.rig import MockBuses, mock_buses, open_hardware
 from tailctl.hal.valves import valve_openings
 from tailctl.net.client import TailClient
@@ -306,6 +307,52 @@ def test_refused_realtime_scheduling_falls_back_to_normal(monkeypatch):
     loop.join(5.0)
     assert loop.error is None and loop.sched == "other"
     assert daemon.ticks == 1 and daemon.supervisor.reason == "one tick"
+
+
+def test_the_threads_sharing_the_gil_run_realtime_below_the_tick(tmp_path):
+    """With ``control.realtime_priority`` the asyncio thread and the recorder's writer run
+    SCHED_FIFO at 1 while the daemon runs (a normal process cannot preempt them while they
+    hold the GIL the tick waits for), and go back to the normal scheduler after it; where the
+    kernel refuses, nothing is left half-moved."""
+    cfg = local_cfg()
+    assert cfg.control.realtime_priority > SHARED_PRIORITY
+    recorder = Recorder(tmp_path / "run", chunk_s=0.1, format="npz")
+    main_tid = threading.get_native_id()
+    seen: dict[str, int] = {}
+
+    def drive(runtime: Runtime) -> None:
+        while runtime.daemon.ticks < 3:
+            time.sleep(0.005)
+        for name, tid in (("asyncio", main_tid), ("recorder", recorder.thread.native_id)):
+            seen[name] = os.sched_getscheduler(tid)
+            seen[name + "_priority"] = os.sched_getparam(tid).sched_priority
+        seen["tick"] = os.sched_getscheduler(runtime.loop_thread.thread.native_id)
+        runtime.daemon.inputs.request_stop("checked")
+
+    runtime, code = serve(cfg, mock_buses(cfg), drive, recorder)
+    recorder.close()
+    assert code == 0
+    if runtime.loop_thread.sched == "other":  # no real-time rights here: nothing moved
+        assert seen["asyncio"] == seen["recorder"] == os.SCHED_OTHER
+    else:
+        assert seen["tick"] == os.SCHED_FIFO
+        assert seen["asyncio"] == seen["recorder"] == os.SCHED_FIFO
+        assert seen["asyncio_priority"] == seen["recorder_priority"] == SHARED_PRIORITY
+    assert os.sched_getscheduler(main_tid) == os.SCHED_OTHER
+
+
+def test_a_refused_share_moves_nothing_and_says_why(monkeypatch):
+    calls: list[int] = []
+
+    def refuse(tid: int, *_args: object) -> None:
+        calls.append(tid)
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    restore, refused = share_realtime([threading.current_thread(), None])
+    assert refused is not None and "not permitted" in refused
+    restore()  # nothing was moved: nothing to put back
+    assert calls == [threading.get_native_id()]
 
 
 def test_a_full_disk_ends_the_recording_not_the_daemon(tmp_path, capsys):

@@ -168,6 +168,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("port", type=int)
     parser.add_argument("--seconds", type=float, default=5.0)
     args = parser.parse_args(argv)
+    # A lab's laptop, not the daemon: whatever policy the parent process had, the normal one.
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     figures = watch(args.host, args.port, args.seconds, lambda: print("subscribed", flush=True))
     print(json.dumps(figures), flush=True)
     return 0

@@ -100,7 +100,8 @@ MEANINGS: dict[str, str] = {
         "shortest time a channel keeps a valve state before it may switch"
     ),
     "ControlConfig.realtime_priority": (
-        "SCHED_FIFO priority of the tick thread (0 = the normal scheduler)"
+        "SCHED_FIFO priority of the tick thread; the daemon's other threads run at 1"
+        " (0 = the normal scheduler for all)"
     ),
     "SafetyConfig.stale_hold_ms": "RUN → HOLD this long after the newest input's plan ran out",
     "SafetyConfig.stale_safe_s": "HOLD → SAFE this long after that",

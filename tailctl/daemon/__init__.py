@@ -16,7 +16,9 @@ Three layers, on purpose:
   50 Hz, the 2-core development machine): asyncio's timer woke 0.75 ms late at p50 and 3 ms
   at p99; a thread sleeping to the deadline 0.15 / 0.2 ms; sleeping to 0.3 ms before it and
   spinning 2 / 7 µs. SCHED_FIFO for this thread (``control.realtime_priority``) removes the
-  multi-millisecond outliers the normal scheduler gives on a busy machine.
+  multi-millisecond outliers the normal scheduler gives on a busy machine; the threads that
+  share the GIL with it run FIFO 1 (`realtime`), or a process that preempts one of them
+  while it holds the GIL delays the tick as much.
 * `Runtime` is the asyncio side: the UDP server, telemetry, recorder, signals, sd_notify and
   lifecycle. It reaches the tick only through `Inputs`, whose slots hold the latest value,
   so the tick never waits for the network.

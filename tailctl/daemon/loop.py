@@ -12,7 +12,6 @@ from __future__ import annotations
 import contextlib
 import gc
 import math
-import os
 import threading
 import time
 from collections.abc import Callable
@@ -22,6 +21,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import structlog
 
+from tailctl.daemon.realtime import set_fifo
 from tailctl.hal.bus import HardwareError
 
 if TYPE_CHECKING:
@@ -127,13 +127,12 @@ class DeadlineLoop:
         self.thread.join(timeout)
 
     def _realtime(self, priority: int) -> None:
-        """SCHED_FIFO for this thread only (Linux schedules threads, pid 0 = the caller)."""
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        error = set_fifo(0, priority)
+        if error is None:
             self.sched = f"fifo:{priority}"
-        except (OSError, AttributeError) as exc:
+        else:
             self.sched = "other"
-            log.warning("tick.realtime_refused", priority=priority, error=str(exc))
+            log.warning("tick.realtime_refused", priority=priority, error=error)
 
     def _run(self) -> None:
         daemon, stats = self.daemon, self.daemon.loop

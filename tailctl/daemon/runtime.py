@@ -8,7 +8,9 @@ import asyncio
 import gc
 import signal
 import sys
+import threading
 import time
+from collections.abc import Callable
 from contextlib import suppress
 from typing import TYPE_CHECKING, Any
 
@@ -19,9 +21,11 @@ from tailctl.control.safety import State, Transition
 from tailctl.control.torso import TorsoCompensation
 from tailctl.daemon.inputs import SetpointPipeline, route
 from tailctl.daemon.loop import SWITCH_INTERVAL_S, DeadlineLoop
+from tailctl.daemon.realtime import SHARED_PRIORITY, share_realtime
 from tailctl.daemon.tick import Daemon, TickRecord
 from tailctl.hal.rig import Hardware
 from tailctl.net.protocol import Command, Kind, Message, Telemetry
+from tailctl.telemetry import logs
 from tailctl.telemetry.channels import Clock
 from tailctl.telemetry.foxglove import FoxgloveServer
 from tailctl.telemetry.publisher import TelemetryPublisher, age_ms, telemetry_flags
@@ -303,6 +307,7 @@ class Runtime:
         if memory is not None:
             memory.load()  # before the tick runs: it starts from what was learned
         sys.setswitchinterval(SWITCH_INTERVAL_S)
+        unshare = self._share_realtime()
         gc.collect()
         gc.freeze()
         self.loop_thread.start()
@@ -320,6 +325,7 @@ class Runtime:
                 with suppress(asyncio.CancelledError):
                     await saver
             self.loop_thread.join()
+            unshare()
             if memory is not None and memory.save():
                 log.info("feedback.state_saved", path=str(memory.path))
             self.server.close()
@@ -341,6 +347,23 @@ class Runtime:
             valves=self.daemon.hw.valves.bits,
         )
         return 0
+
+    def _share_realtime(self) -> Callable[[], None]:
+        """The threads that share the GIL with a real-time tick run real-time too (below it):
+        this one (asyncio), the recorder's writer and the log writer."""
+        if not self.cfg.control.realtime_priority:
+            return lambda: None
+        writer = logs.writer()
+        restore, refused = share_realtime(
+            [
+                threading.current_thread(),
+                None if self.recorder is None else self.recorder.thread,
+                None if writer is None else writer.thread,
+            ]
+        )
+        if refused is not None:
+            log.warning("daemon.realtime_refused", priority=SHARED_PRIORITY, error=refused)
+        return restore
 
     async def _start_viz(self) -> None:
         """The live view is a convenience: if it cannot listen, the daemon runs without it."""

@@ -35,6 +35,11 @@ class BackgroundWriter:
         self._thread = threading.Thread(target=self._run, name="log-writer", daemon=True)
         self._thread.start()
 
+    @property
+    def thread(self) -> threading.Thread:
+        """The writing thread (the daemon schedules it beside the tick)."""
+        return self._thread
+
     def put(self, line: str) -> None:
         try:
             self._queue.put_nowait(line)

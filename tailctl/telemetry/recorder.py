@@ -255,6 +255,11 @@ class Recorder:
         if not self.closed:
             self._mocap.append({"t": t, "yz": yz})
 
+    @property
+    def thread(self) -> threading.Thread:
+        """The writer thread (the daemon schedules it beside the tick)."""
+        return self._writer
+
     def seal(self) -> None:
         """Hand the buffered rows to the writer as the next chunk."""
         if self._ticks.n or self._mocap.n:

@@ -9,7 +9,11 @@ behaviour) and, after the run, names a cause for every tick that started later t
 * the recorder's and anyone's ``os.fsync``, the log writer's writes, the live view's flush:
   each call's start and end and its thread;
 * the host: ``/proc/stat`` sampled every ``CPU_PERIOD_S`` for CPU steal (a hypervisor took
-  the cores) and for the busy time of other processes (``/proc/self/stat`` is ours).
+  the cores) and for the busy time of other processes (``/proc/self/stat`` is ours);
+* the tick thread's own wait (`TickWait`): from the end of one tick to the start of the next
+  it should switch out once, to sleep. More voluntary switches are waits for the GIL; a grown
+  run-queue delay (``/proc/self/task/*/schedstat``) is a wait for a CPU, its own or that of
+  the thread that held the GIL; neither is time the guest did not run at all.
 
 A late tick is explained by an event that overlaps the window from one period before its
 deadline to its start, or by a host sample around it with steal or a busy machine; a tick
@@ -23,6 +27,8 @@ from __future__ import annotations
 
 import gc
 import os
+import resource
+import sys
 import threading
 import time
 from collections import deque
@@ -42,6 +48,10 @@ MIN_EVENT_S = 0.0005
 BUSY_CORES = 0.75
 #: Steal above this share of the machine's time is the hypervisor's.
 STEAL_SHARE = 0.02
+#: A tick that starts this late gets its wait explained by `TickWait`.
+WAIT_LATE_S = 0.002
+#: Ticks between re-listings of the process's threads (they start and end).
+RELIST_TICKS = 250
 
 
 @dataclass(frozen=True)
@@ -96,6 +106,21 @@ class HostProbe:
 
         setattr(owner, attr, timed)
         self._undo.append(lambda: setattr(owner, attr, inner))
+
+    def watch_tick(self, daemon: Any) -> None:
+        """Explain the tick thread's late starts (`TickWait` around ``daemon.tick``)."""
+        wait = TickWait(self.events)
+        inner = daemon.tick
+
+        def tick(deadline: float) -> Any:
+            wait.started(deadline)
+            try:
+                return inner(deadline)
+            finally:
+                wait.ended()
+
+        daemon.tick = tick
+        self._undo.append(lambda: setattr(daemon, "tick", inner))
 
     def start(self) -> HostProbe:
         gc.callbacks.append(self._on_gc)
@@ -171,3 +196,89 @@ class HostProbe:
             "steal": round(self._steal_s / total, 4),
             "other_cores": round(self._others_s / total, 3),
         }
+
+
+class TickWait:
+    """What the tick thread waited for between the end of one tick and the start of the next.
+
+    Called from the tick thread only; reads its own switch counts (``getrusage`` per thread)
+    and every thread's run-queue delay through descriptors kept open (about 2 µs a thread).
+    """
+
+    def __init__(self, events: deque[Event]) -> None:
+        self.events = events
+        self._fds: dict[int, int] = {}
+        self._ticks = 0
+        self._before: tuple[resource.struct_rusage, dict[int, int]] | None = None
+
+    def _relist(self) -> None:
+        now = {int(t) for t in os.listdir("/proc/self/task")}
+        for tid in set(self._fds) - now:
+            os.close(self._fds.pop(tid))
+        for tid in now - set(self._fds):
+            try:
+                self._fds[tid] = os.open(f"/proc/self/task/{tid}/schedstat", os.O_RDONLY)
+            except FileNotFoundError:  # ended between the listing and the open
+                continue
+
+    def _run_delays(self) -> dict[int, int]:
+        """Nanoseconds each thread has spent runnable but waiting for a CPU."""
+        out = {}
+        for tid, fd in self._fds.items():
+            try:
+                out[tid] = int(os.pread(fd, 96, 0).split()[1])
+            except (OSError, IndexError):  # the thread ended
+                continue
+        return out
+
+    def ended(self) -> None:
+        if self._ticks % RELIST_TICKS == 0:
+            self._relist()
+        self._ticks += 1
+        self._before = (resource.getrusage(resource.RUSAGE_THREAD), self._run_delays())
+
+    def started(self, deadline: float) -> None:
+        now = time.monotonic()
+        if now - deadline < WAIT_LATE_S or self._before is None:
+            return
+        usage, delays = resource.getrusage(resource.RUSAGE_THREAD), self._run_delays()
+        frames = sys._current_frames()
+        self.events.append(Event(self._cause(usage, delays, frames), deadline, now, "tick"))
+
+    def _cause(
+        self, usage: resource.struct_rusage, delays: dict[int, int], frames: dict[int, Any]
+    ) -> str:
+        before_usage, before_delays = self._before or (usage, delays)
+        own = threading.get_native_id()
+        grown = {
+            tid: (ns - before_delays[tid]) / 1e6
+            for tid, ns in delays.items()
+            if tid in before_delays
+        }
+        gil_waits = usage.ru_nvcsw - before_usage.ru_nvcsw - 1  # one switch is the sleep
+        preempted = usage.ru_nivcsw - before_usage.ru_nivcsw
+        own_ms = grown.pop(own, 0.0)
+        if gil_waits > 0:
+            tid, ms = max(grown.items(), key=lambda kv: kv[1], default=(0, 0.0))
+            if ms < 0.5:
+                return f"GIL wait ({gil_waits}x; no thread of ours short of a CPU)"
+            name, where = _thread_at(tid, frames)
+            return f"GIL wait behind {name} ({gil_waits}x; it waited {ms:.1f} ms for a CPU{where})"
+        if own_ms >= 0.5 or preempted:
+            return f"tick thread waiting for a CPU ({own_ms:.1f} ms, preempted {preempted}x)"
+        return "guest not running (no GIL or CPU wait seen by the guest)"
+
+
+def _thread_at(tid: int, frames: dict[int, Any]) -> tuple[str, str]:
+    """A thread's name and the line it is at (" at file:line function"), from its native id."""
+    for th in threading.enumerate():
+        if th.native_id == tid:
+            frame = frames.get(th.ident) if th.ident is not None else None
+            if frame is None:
+                return th.name, ""
+            code = frame.f_code
+            return (
+                th.name,
+                f" at {os.path.basename(code.co_filename)}:{frame.f_lineno} {code.co_name}",
+            )
+    return f"thread {tid} (not Python's)", ""

@@ -38,6 +38,7 @@ import asyncio
 import gc
 import json
 import math
+import os
 import socket
 import sys
 import tempfile
@@ -97,6 +98,12 @@ def stamp() -> int:
     return time.time_ns() // 1000
 
 
+def ordinary_thread() -> None:
+    """The normal scheduler for a stand-in of another machine: threads inherit the policy of
+    the one that starts them, and the daemon's asyncio thread runs real-time."""
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
 class SoakRuntime(Runtime):
     """The daemon's runtime, also keeping every transition and each tick's lateness."""
 
@@ -135,6 +142,7 @@ class Quadruped(threading.Thread):
         self.sent = 0
 
     def run(self) -> None:
+        ordinary_thread()
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
             seq = 1
             sock.sendto(encode_command(Command.RESUME, seq, stamp()), self.address)
@@ -185,6 +193,7 @@ class Fuzzer(threading.Thread):
         self.sent = 0
 
     def run(self) -> None:
+        ordinary_thread()
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
             seq = 1
             while not self.stop_event.wait(float(self.rng.uniform(0.005, 0.045))):
@@ -204,6 +213,7 @@ class Subscriber(threading.Thread):
         self.last_tick: int | None = None
 
     def run(self) -> None:
+        ordinary_thread()
         with TailClient(*self.address, timeout=1.0) as client:
             renew = 0.0
             while not self.stop_event.is_set():
@@ -318,6 +328,7 @@ def soak(
         ticks=int((seconds + 120) * cfg.control.rate_hz),
     )
     daemon = runtime.daemon
+    probe.watch_tick(daemon)
     rig.twin.on_mocap(lambda _t, y, z: daemon.inputs.put_mocap((y, z), time.monotonic()))
     runner = WallClockRunner(rig.twin).start()
     stop = threading.Event()
