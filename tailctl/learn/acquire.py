@@ -21,8 +21,9 @@ import dataclasses
 import shutil
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -93,13 +94,7 @@ def record_set_sim(
     from tailctl.sim.rig import SimRig  # the sim extra: only the twin needs it
 
     with SimRig(cfg, params=params, seed=seed) as rig:
-        recorder = Recorder(
-            partial,
-            header=header,
-            chunk_s=cfg.recorder.chunk_s,
-            rate_hz=cfg.control.rate_hz,
-            format=cfg.recorder.format,
-        )
+        recorder = _set_recorder(cfg, partial, header)
 
         def on_tick(r: TickRecord) -> None:
             recorder.tick_row(
@@ -131,6 +126,17 @@ def record_set_sim(
     return final
 
 
+def _set_recorder(cfg: Config, partial: Path, header: Mapping[str, Any]) -> Recorder:
+    """One set's recorder, in the recorder's configured chunks and format."""
+    return Recorder(
+        partial,
+        header=header,
+        chunk_s=cfg.recorder.chunk_s,
+        rate_hz=cfg.control.rate_hz,
+        format=cfg.recorder.format,
+    )
+
+
 def _partial(out: Path, index: int) -> tuple[Path, Path]:
     final = set_dir(out, index)
     partial = final.with_name(final.name + ".partial")
@@ -157,13 +163,7 @@ def record_set_live(
     }
     if mocap_latency_s is not None:
         header["mocap_latency_s"] = mocap_latency_s
-    recorder = Recorder(
-        partial,
-        header=header,
-        chunk_s=cfg.recorder.chunk_s,
-        rate_hz=cfg.control.rate_hz,
-        format=cfg.recorder.format,
-    )
+    recorder = _set_recorder(cfg, partial, header)
     hardware = open_hardware(cfg)
     try:
         runtime = Runtime(cfg, hardware, recorder=recorder)
