@@ -1,5 +1,6 @@
-"""ΔP targets (paper §III.D): bounded by 50 kPa and lowering the FK tracking loss on every
-trajectory family, on a small instance with nets trained here on a synthetic tail."""
+"""P-comp fitted through the frozen FK (paper §III.D, `tailctl.learn.pcomp`): on a small
+instance with nets trained here on a synthetic tail, the net and its FIR each leave less tip
+error through the FK than the IK alone, within the pressure and ΔP bounds."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import pytest
 import torch
 
 from tailctl.learn import pcomp
-from tailctl.learn.nets import TABLE_I, build
+from tailctl.learn.nets import TABLE_I, SeqNet, build
 from tailctl.learn.train import TrainConfig, fit
 
 torch.set_num_threads(1)
@@ -59,37 +60,95 @@ def test_trajectories_cover_every_family_inside_the_workspace(nets):
     assert np.all(dwelling[polygons & slow] > 0.2) and np.all(dwelling[~slow] == 0)
 
 
-def test_delta_p_is_bounded_and_lowers_the_loss_on_every_family(nets):
+def _split(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fit, validation and test trajectories; the last two hold one of each family."""
+    idx = np.arange(n)
+    return idx[: n - 8], idx[n - 8 : n - 4], idx[n - 4 :]
+
+
+def _compensator(s: pcomp.Streams) -> SeqNet:
+    from tailctl.learn import pipeline
+
+    small = dataclasses.replace(TABLE_I["pcomp"], hidden=12, fc1=8)
+    return pipeline.compensator_net(s, small, 0.1)
+
+
+def test_the_net_and_its_fir_each_track_better_than_the_ik_alone(nets):
     fk, ik, ws = nets
-    trajs = pcomp.make_trajectories(8, 100, ws, seed=1)
-    result = pcomp.delta_p_targets(fk, ik, trajs, batch=8, epochs=30, log=lambda _m: None)
-    assert np.abs(result.dp).max() <= pcomp.MAX_DP_KPA + 1e-4
-    assert np.all(result.p_md + result.dp >= 40.0 - 1e-4)
-    assert np.all(result.p_md + result.dp <= 210.0 + 1e-4)
-    for k, family in enumerate(pcomp.FAMILIES):
-        mine = trajs.family == k
-        assert result.loss_end[mine].mean() < 0.8 * result.loss_start[mine].mean(), family
+    s = pcomp.ik_streams(fk, ik, pcomp.make_trajectories(24, 150, ws, seed=1))
+    fit_i, val_i, test_i = _split(24)
+    cfg = pcomp.ThroughFk(lr=0.03, batch=4, max_epochs=15, patience=15)
+    net = _compensator(s)
+    comp = pcomp.net_compensator(net)
+    assert float(comp(s.error).detach().abs().max()) == 0.0  # a fresh P-comp starts as no compensation
+    fir = pcomp.FirCompensator(32, net.x_mean, net.x_std, net.y_std)
+    alone = pcomp.tracking_mm(fk, s, test_i, None, cfg)
+    for module, c in ((net, comp), (fir, fir)):
+        hist = pcomp.fit_through_fk(module, c, fk, s, fit_i, val_i, cfg, log=lambda _m: None)
+        assert hist.best_epoch > 0
+        assert np.all(pcomp.tracking_mm(fk, s, test_i, c, cfg) < 0.9 * alone)
     # E_T is the P-comp input: target minus FK of the uncorrected IK pressures.
-    t_md = pcomp.run_batch(fk, pcomp.run_batch(ik, trajs.targets)).numpy()
-    assert np.allclose(result.error, trajs.targets - t_md, atol=1e-3)
+    t_md = pcomp.run_batch(fk, pcomp.run_batch(ik, s.targets))
+    assert torch.allclose(s.error, s.targets - t_md, atol=1e-4)
 
 
-def test_a_tight_bound_is_respected_even_when_the_optimum_lies_beyond_it(nets):
+def test_the_best_validation_state_is_the_one_kept(nets):
+    """Far too fast a rate wrecks the net after its best epoch; what is left is that best."""
     fk, ik, ws = nets
-    trajs = pcomp.make_trajectories(4, 60, ws, seed=2)
-    target = torch.as_tensor(trajs.targets, dtype=torch.float32)
-    p_md = pcomp.run_batch(ik, target)
-    dp, start, end, ran = pcomp.optimise_batch(
-        fk, p_md, target, (40.0, 210.0), max_dp=2.0, epochs=20
-    )
-    assert float(dp.abs().max()) <= 2.0 + 1e-6
-    assert float(dp.abs().max()) == pytest.approx(2.0, abs=1e-3)  # the bound is active
-    assert ran == 20 and float(end.mean()) < float(start.mean())
+    s = pcomp.ik_streams(fk, ik, pcomp.make_trajectories(12, 100, ws, seed=4))
+    fit_i, val_i, _ = _split(12)
+    cfg = pcomp.ThroughFk(lr=0.5, batch=2, max_epochs=6, patience=6)
+    net = _compensator(s)
+    comp = pcomp.net_compensator(net)
+    hist = pcomp.fit_through_fk(net, comp, fk, s, fit_i, val_i, cfg, log=lambda _m: None)
+    assert max(hist.val) > hist.best_val
+    t_norm = fk.normalise_y(s.targets[val_i])
+    with torch.no_grad():
+        yn, _ = pcomp._compensated_tip(fk, s, val_i, comp, cfg)
+    assert float(((yn - t_norm) ** 2).mean()) == pytest.approx(hist.best_val, rel=1e-5)
+
+
+def test_pressures_stay_inside_their_limits_and_the_dp_bound(nets):
+    fk, ik, ws = nets
+    s = pcomp.ik_streams(fk, ik, pcomp.make_trajectories(4, 60, ws, seed=2))
+    idx = np.arange(4)
+    seen: list[torch.Tensor] = []
+
+    def spy(p: torch.Tensor) -> torch.Tensor:
+        seen.append(p.detach().clone())
+        return p
+
+    cfg = pcomp.ThroughFk(max_dp=2.0, p_limits=(60.0, 140.0))
+    original = fk.normalise_x
+    fk.normalise_x = lambda p: original(spy(p))  # type: ignore[method-assign]
+    try:
+        pcomp._compensated_tip(fk, s, idx, lambda e: torch.full((*e.shape[:2], 10), 1e3), cfg)
+    finally:
+        fk.normalise_x = original  # type: ignore[method-assign]
+    p = seen[0]
+    assert float(p.min()) >= 60.0 - 1e-4 and float(p.max()) <= 140.0 + 1e-4
+    inside = (s.p_md > 62.0) & (s.p_md < 138.0)
+    assert torch.allclose((p - s.p_md)[inside], torch.tensor(2.0), atol=1e-4)
+
+
+def test_the_penalty_keeps_the_correction_small(nets):
+    fk, ik, ws = nets
+    s = pcomp.ik_streams(fk, ik, pcomp.make_trajectories(12, 100, ws, seed=6))
+    fit_i, val_i, test_i = _split(12)
+    rms = []
+    for penalty in (0.0, 300.0):
+        cfg = pcomp.ThroughFk(lr=0.01, batch=4, max_epochs=6, patience=6, penalty=penalty)
+        net = _compensator(s)
+        fir = pcomp.FirCompensator(32, net.x_mean, net.x_std, net.y_std)
+        pcomp.fit_through_fk(fir, fir, fk, s, fit_i, val_i, cfg, log=lambda _m: None)
+        with torch.no_grad():
+            rms.append(float(fir(s.error[test_i]).pow(2).mean().sqrt()))
+    assert rms[1] < 0.5 * rms[0]
 
 
 def test_pcomp_training_stops_at_its_epoch_cap(nets, tmp_path):
-    """P-comp trains at most `PcompConfig.max_epochs` however long the others may train:
-    trained to its validation optimum it tracked worse in closed loop (docs/results.md)."""
+    """P-comp trains at most its own cap (`ThroughFk.max_epochs`, part of `train all`'s
+    budget) however long the other nets may train, and reports the tip through the FK."""
     from tailctl.learn import pipeline
     from tailctl.learn.dataset import Dataset, SetData
 
@@ -101,10 +160,16 @@ def test_pcomp_training_stops_at_its_epoch_cap(nets, tmp_path):
         sets.append(SetData(f"set-{k}", kpa, tip, np.full_like(kpa, np.nan)))
     pipeline.save_checkpoint(tmp_path / "ik.pt", ik, {"name": "ik"})
     cfg = TrainConfig(max_epochs=50, patience=50, stream_ticks=32, window_ticks=32, batch=8)
-    pcfg = pipeline.PcompConfig(trajectories=6, ticks=64, dp_epochs=3, max_epochs=2)
+    pcfg = pipeline.PcompConfig(
+        trajectories=6, ticks=64, through_fk=pcomp.ThroughFk(batch=2, max_epochs=2, patience=50)
+    )
     small = dataclasses.replace(TABLE_I["pcomp"], hidden=8, fc1=8)
     info = pipeline.train_pcomp(
         Dataset(sets, test=[2]), tmp_path, cfg, pcfg, "test", small, lambda _m: None, fk=fk
     )
     assert info["history"]["epochs"] == 2
-    assert pipeline.PcompConfig().max_epochs == 25
+    assert pipeline.PcompConfig().through_fk.max_epochs == 25
+    assert set(info["test_rmse_sets"][0]) == {"y_mm", "z_mm"}
+    assert set(info["baseline"]["ratio"]) == {"y_mm", "z_mm"}
+    sim = info["data"]["fk_sim"]
+    assert set(sim) == {"ik_only_mm", "fir_mm", "ppc_mm"}

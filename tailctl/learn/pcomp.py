@@ -1,18 +1,29 @@
-"""P-comp training targets (paper §III.D): the ΔP that makes FK(IK(T) + ΔP) follow T.
+"""P-comp training (paper §III.D): a compensator E_T → ΔP that makes FK(IK(T) + ΔP) follow T.
 
-ΔP cannot be measured, so it is found by gradient descent through the frozen FK net:
-minimise the mean ‖FK(IK(T) + ΔP) − T‖² over a trajectory, |ΔP| ≤ 50 kPa (and IK(T) + ΔP
-within the pressure limits), Adam, until the loss falls below 1e-4 (in units of FK's output
-std, i.e. ~1 % of the tip spread) or after 100 epochs. The trajectories are the paper's
-shapes (circle, hexagon, square) at non-static (60–85 mm/s) and quasi-static (12–17 mm/s)
-speeds (slow polygons dwell 1 s at three points per edge, paper §IV.C), with radii, centres
-and phases drawn at random inside the workspace, plus random smooth curves. Each trajectory
-is a long stream from the zero state, cut into sequences of `SEQUENCE_TICKS` for counting;
-FK and IK run over it whole, as in the daemon.
+The paper first finds, per trajectory, the ΔP that minimises the tracking error through the
+frozen FK, then fits P-comp to those targets. Those targets are the wrong thing to fit: the
+optimum over a whole trajectory looks ahead (a pressure moves the tip for many ticks after
+it), and most of its 10 channels lie where the 2-D tip does not see them, so a causal net of
+the tip error explains little of it. Measured on the 18 twin sets, through the FK of the
+default recipe (its linear path): a FIR on E_T explained 1 % of the targets' variance, and
+P-comp trained on them made its own FK-simulated tracking worse, 7.62 → 8.54 mm.
+
+So P-comp is trained for what it is for: its own ΔP(E_T), fed through the frozen FK, scored
+by the tip error left, with a small penalty on |ΔP| so that the directions the tip does not
+see stay at zero. The pressures are clipped to their limits and ΔP to ±50 kPa on the way, so
+nothing is learnt from pressures the valves cannot reach. The baseline, fitted the same way
+on the same trajectories, is a linear FIR on the last 32 ticks of E_T.
+
+The trajectories are the paper's shapes (circle, hexagon, square) at non-static (60–85 mm/s)
+and quasi-static (12–17 mm/s) speeds (slow polygons dwell 1 s at three points per edge,
+paper §IV.C), with radii, centres and phases drawn at random inside the workspace, plus
+random smooth curves. Each is a long stream from the zero state; FK, IK and P-comp run over
+it whole, as in the daemon.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from collections.abc import Callable
@@ -20,14 +31,14 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from torch import nn
 
 from tailctl.learn.nets import SeqNet
+from tailctl.learn.train import History
 from tailctl.ppc import trajectories as tr
 
 FAMILIES = ("circle", "hexagon", "square", "random")
 MAX_DP_KPA = 50.0
-LOSS_TOL = 1e-4
-SEQUENCE_TICKS = 32
 FAST_SPEED = (60.0, 85.0)
 SLOW_SPEED = (12.0, 17.0)
 
@@ -51,10 +62,6 @@ class TrajectorySet:
     targets: np.ndarray  # [N, L, 2] mm
     family: np.ndarray  # [N] index into FAMILIES
     speed: np.ndarray  # [N] mm/s
-
-    @property
-    def sequences(self) -> int:
-        return self.targets.shape[0] * (self.targets.shape[1] // SEQUENCE_TICKS)
 
 
 def _window(path: np.ndarray, ticks: int, rng: np.random.Generator) -> np.ndarray:
@@ -123,90 +130,165 @@ def run_batch(net: SeqNet, x: np.ndarray | torch.Tensor) -> torch.Tensor:
 
 
 @dataclass(frozen=True)
-class DeltaP:
-    dp: np.ndarray  # [N, L, 10] kPa
-    p_md: np.ndarray  # [N, L, 10] IK(T)
-    error: np.ndarray  # [N, L, 2] E_T = T − FK(IK(T)), the P-comp input
-    loss_start: np.ndarray  # [N] per trajectory, FK-std units
-    loss_end: np.ndarray  # [N]
-    epochs: list[int]  # per batch
+class Streams:
+    """What P-comp trains on, per trajectory [N, L, ·]: the targets T, the IK's pressures
+    P_md = IK(T), and the tip error E_T = T − FK(P_md) the daemon feeds P-comp."""
+
+    targets: torch.Tensor
+    p_md: torch.Tensor
+    error: torch.Tensor
 
 
-def optimise_batch(
+def ik_streams(fk: SeqNet, ik: SeqNet, trajs: TrajectorySet) -> Streams:
+    target = torch.as_tensor(trajs.targets, dtype=torch.float32)
+    p_md = run_batch(ik, target)
+    return Streams(target, p_md, target - run_batch(fk, p_md))
+
+
+#: E_T → ΔP (kPa) over whole streams [N, L, 2] → [N, L, C].
+Compensator = Callable[[torch.Tensor], torch.Tensor]
+
+
+def net_compensator(net: SeqNet) -> Compensator:
+    return lambda error: net(error, net.zero_state(error.shape[0]))[0]
+
+
+class FirCompensator(nn.Module):
+    """The baseline: ΔP[i] = Σ_k W_k E_T[i − k] + b over the last ``taps`` ticks, on the
+    net's normalisation (before the first tick the history repeats the first row, as in
+    `tailctl.learn.baseline`). It starts at zero: no compensation."""
+
+    def __init__(self, taps: int, x_mean: torch.Tensor, x_std: torch.Tensor, y_std: torch.Tensor):
+        super().__init__()
+        self.taps = taps
+        self.register_buffer("x_mean", x_mean.clone())
+        self.register_buffer("x_std", x_std.clone())
+        self.register_buffer("y_std", y_std.clone())
+        self.conv = nn.Conv1d(len(x_mean), len(y_std), taps)
+        nn.init.zeros_(self.conv.weight)
+        nn.init.zeros_(self.conv.bias)
+
+    def forward(self, error: torch.Tensor) -> torch.Tensor:
+        xn = ((error - self.x_mean) / self.x_std).transpose(1, 2)
+        padded = torch.cat([xn[..., :1].expand(-1, -1, self.taps - 1), xn], 2)
+        return self.conv(padded).transpose(1, 2) * self.y_std
+
+
+@dataclass(frozen=True)
+class ThroughFk:
+    """How a compensator is fitted through the frozen FK. The rate, batch and penalty were
+    measured on the twin's 18 sets with the default recipe's FK: 0.003 and 0.01 reached the
+    same tracking (3.5 / 3.4 mm from 5.8), and a penalty of 1e-3 on (ΔP / 10 kPa)² left
+    ΔP at 1.3 kPa RMS where the unpenalised optimum through the same FK reaches 8.4."""
+
+    lr: float = 0.003
+    batch: int = 20  # trajectories per step
+    max_epochs: int = 25
+    patience: int = 8
+    max_seconds: float = 150.0
+    penalty: float = 1e-3
+    dp_scale_kpa: float = 10.0
+    clip: float = 1.0
+    p_limits: tuple[float, float] = (40.0, 210.0)
+    max_dp: float = MAX_DP_KPA
+    seed: int = 0
+
+
+def _compensated_tip(
+    fk: SeqNet, s: Streams, idx: np.ndarray, comp: Compensator, cfg: ThroughFk
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(the FK's normalised tip with the compensator's ΔP, that ΔP) on trajectories ``idx``."""
+    dp = comp(s.error[idx])
+    p = torch.clamp(s.p_md[idx] + torch.clamp(dp, -cfg.max_dp, cfg.max_dp), *cfg.p_limits)
+    yn, _ = fk.forward_normalised(fk.normalise_x(p), fk.zero_state(len(idx)))
+    return yn, dp
+
+
+def tracking_mm(
+    fk: SeqNet, s: Streams, idx: np.ndarray, comp: Compensator | None, cfg: ThroughFk
+) -> np.ndarray:
+    """RMSE (mm) per axis of the FK's tip against the targets, pooled over ``idx``, with the
+    compensator's ΔP (None: the IK's pressures alone)."""
+    with torch.no_grad():
+        if comp is None:
+            tip = run_batch(fk, s.p_md[idx])
+        else:
+            yn, _ = _compensated_tip(fk, s, idx, comp, cfg)
+            tip = yn * fk.y_std + fk.y_mean
+        return torch.sqrt(((tip - s.targets[idx]) ** 2).mean(dim=(0, 1))).double().numpy()
+
+
+def fit_through_fk(
+    module: nn.Module,
+    comp: Compensator,
     fk: SeqNet,
-    p_md: torch.Tensor,
-    target: torch.Tensor,
-    p_limits: tuple[float, float],
-    max_dp: float = MAX_DP_KPA,
-    lr: float = 1.0,
-    epochs: int = 100,
-    tol: float = LOSS_TOL,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
-    """(ΔP, loss per trajectory at the start, at the end, epochs run) for one batch."""
+    s: Streams,
+    fit_idx: np.ndarray,
+    val_idx: np.ndarray,
+    cfg: ThroughFk,
+    log: Callable[[str], None] = print,
+    label: str = "pcomp",
+) -> History:
+    """Adam on the tracking error through the frozen FK plus the ΔP penalty; the best state on
+    validation (tracking alone) is kept, so the compensator as it started (no compensation,
+    or the net fine-tuning starts from) stays unless training beats it."""
     for p in fk.parameters():
         p.requires_grad_(False)
     fk.eval()
-    lo = torch.clamp(p_limits[0] - p_md, min=-max_dp)
-    hi = torch.clamp(p_limits[1] - p_md, max=max_dp)
-    dp = torch.zeros_like(p_md, requires_grad=True)
-    opt = torch.optim.Adam([dp], lr=lr)
-    tn = fk.normalise_y(target)
-    zero = fk.zero_state(p_md.shape[0])
+    t_norm = fk.normalise_y(s.targets)
 
-    def per_traj() -> torch.Tensor:
-        yn, _ = fk.forward_normalised(fk.normalise_x(p_md + dp), zero)
-        return ((yn - tn) ** 2).mean(dim=(1, 2))
-
-    start = per_traj().detach()
-    ran = 0
-    while ran < epochs:
-        loss = per_traj().mean()
-        if loss.item() < tol:
-            break
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    def val_mse() -> float:
+        module.eval()
         with torch.no_grad():
-            dp.copy_(torch.maximum(torch.minimum(dp, hi), lo))
-        ran += 1
-    end = per_traj().detach()
-    return dp.detach(), start, end, ran
+            yn, _ = _compensated_tip(fk, s, val_idx, comp, cfg)
+            return float(((yn - t_norm[val_idx]) ** 2).mean())
 
-
-def delta_p_targets(
-    fk: SeqNet,
-    ik: SeqNet,
-    trajs: TrajectorySet,
-    p_limits: tuple[float, float] = (40.0, 210.0),
-    batch: int = 60,
-    log: Callable[[str], None] = print,
-    lr: float = 1.0,
-    epochs: int = 100,
-) -> DeltaP:
-    """ΔP for every trajectory, in batches; logs progress per batch."""
-    n = trajs.targets.shape[0]
-    dps, pmds, errs, l0, l1, eps = [], [], [], [], [], []
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng([cfg.seed, 13])
+    opt = torch.optim.Adam(module.parameters(), lr=cfg.lr)
+    hist = History(lr=cfg.lr, planned_epochs=cfg.max_epochs)
+    hist.best_val = val_mse()
+    best = copy.deepcopy(module.state_dict())
+    log(f"{label} epoch   0  as it starts  val {hist.best_val:.4f}")
     t0 = time.monotonic()
-    for b in range(0, n, batch):
-        target = torch.as_tensor(trajs.targets[b : b + batch], dtype=torch.float32)
-        p_md = run_batch(ik, target)
-        t_md = run_batch(fk, p_md)
-        dp, start, end, ran = optimise_batch(fk, p_md, target, p_limits, lr=lr, epochs=epochs)
-        dps.append(dp.numpy())
-        pmds.append(p_md.numpy())
-        errs.append((target - t_md).numpy())
-        l0.append(start.numpy())
-        l1.append(end.numpy())
-        eps.append(ran)
+    while hist.epochs < cfg.max_epochs:
+        module.train()
+        order = rng.permutation(fit_idx)
+        total = 0.0
+        for b in range(0, len(order), cfg.batch):
+            idx = order[b : b + cfg.batch]
+            yn, dp = _compensated_tip(fk, s, idx, comp, cfg)
+            track = ((yn - t_norm[idx]) ** 2).mean()
+            loss = track + cfg.penalty * ((dp / cfg.dp_scale_kpa) ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(module.parameters(), cfg.clip)
+            opt.step()
+            total += float(track.detach()) * len(idx)
+        hist.epochs += 1
+        hist.train.append(total / len(order))
+        hist.val.append(val_mse())
+        hist.seconds = time.monotonic() - t0
+        mark = ""
+        if hist.val[-1] < hist.best_val:
+            hist.best_val, hist.best_epoch, mark = hist.val[-1], hist.epochs, " *"
+            best = copy.deepcopy(module.state_dict())
         log(
-            f"dP batch {b // batch + 1}/{math.ceil(n / batch)}: loss {float(start.mean()):.4f}"
-            f" -> {float(end.mean()):.4f} in {ran} epochs ({time.monotonic() - t0:.0f} s)"
+            f"{label} epoch {hist.epochs:3d}  train {hist.train[-1]:.4f}  val {hist.val[-1]:.4f}"
+            f"  {hist.seconds:6.1f} s{mark}"
         )
-    return DeltaP(
-        np.concatenate(dps).astype(np.float64),
-        np.concatenate(pmds).astype(np.float64),
-        np.concatenate(errs).astype(np.float64),
-        np.concatenate(l0),
-        np.concatenate(l1),
-        eps,
+        if hist.epochs - hist.best_epoch >= cfg.patience:
+            hist.stopped = f"no better validation in {cfg.patience} epochs"
+            break
+        if hist.seconds >= cfg.max_seconds:
+            hist.stopped = f"time budget {cfg.max_seconds:.0f} s"
+            break
+    else:
+        hist.stopped = f"{cfg.max_epochs} epochs (max)"
+    module.load_state_dict(best)
+    module.eval()
+    log(
+        f"{label} done: best val {hist.best_val:.4f} at epoch {hist.best_epoch} "
+        f"({hist.stopped}, {hist.seconds:.1f} s)"
     )
+    return hist

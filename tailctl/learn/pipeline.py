@@ -9,7 +9,7 @@ i.e. everything the metadata needs, so export is a separate, repeatable step.
 from __future__ import annotations
 
 import dataclasses
-import time
+import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -23,7 +23,7 @@ from tailctl.learn import observable, pcomp
 from tailctl.learn.baseline import FIR_TAPS, Fir, fit_fir, rmse_per_output
 from tailctl.learn.nets import DEFAULT, NetSpec, SeqNet, build
 from tailctl.learn.train import TrainConfig, fit, stream_rmse
-from tailctl.ppc.metadata import FK_NAMES, rmse_keys
+from tailctl.ppc.metadata import rmse_keys
 
 Log = Callable[[str], None]
 #: Fine-tuning's rate, as a fraction of the net's own: it refines a solution (measured in
@@ -39,20 +39,16 @@ VAL_FRACTION = 0.15
 class PcompConfig:
     trajectories: int = 200
     ticks: int = 960
-    dp_lr: float = 4.0
-    dp_epochs: int = 100
-    batch: int = 100
     test_fraction: float = 0.1
     p_limits: tuple[float, float] = (40.0, 210.0)
-    # Measured in closed loop on the twin (docs/results.md): P-comps trained to their
-    # validation optimum (59–130 epochs) tracked worse than ones stopped near epoch 22,
-    # which fit the FK's own errors less. A cap below `TrainConfig.max_epochs`.
-    max_epochs: int = 25
+    through_fk: pcomp.ThroughFk = dataclasses.field(default_factory=pcomp.ThroughFk)
+    dp_std_fraction: float = 0.1
 
 
 def rmse_dict(name: str, err_rms: np.ndarray) -> dict[str, float]:
-    """Per-output RMSE → the metadata keys: FK per axis, pressure nets over all channels."""
-    if name in FK_NAMES:
+    """Per-output RMSE → the metadata keys: the tip per axis (the FKs, and P-comp scored by
+    the tip it leaves through the FK), pressure nets over all channels."""
+    if rmse_keys(name) == ("y_mm", "z_mm"):
         return {"y_mm": float(err_rms[0]), "z_mm": float(err_rms[1])}
     return {"kpa": float(np.sqrt(np.mean(err_rms**2)))}
 
@@ -295,8 +291,8 @@ def train_pcomp(
     start: SeqNet | None = None,
     fk: SeqNet | None = None,
 ) -> dict[str, Any]:
-    """ΔP targets through the frozen FK (``fk``, default the run's) and IK of ``run``, then
-    P-comp on (E_T → ΔP), fine-tuning ``start`` if given."""
+    """P-comp and its FIR, each fitted through the frozen FK (``fk``, default the run's) on
+    the IK of ``run``'s trajectories (`tailctl.learn.pcomp`), fine-tuning ``start`` if given."""
     if fk is None:
         fk, _ = load_checkpoint(run / "fk.pt")
     ik, _ = load_checkpoint(run / "ik.pt")
@@ -304,81 +300,87 @@ def train_pcomp(
     ws = pcomp.Workspace.from_tips(tips)
     trajs = pcomp.make_trajectories(pcfg.trajectories, pcfg.ticks, ws, seed=cfg.seed)
     log(
-        f"pcomp: {pcfg.trajectories} trajectories x {pcfg.ticks} ticks = {trajs.sequences} "
-        f"sequences of {pcomp.SEQUENCE_TICKS}; workspace centre {ws.centre}, "
-        f"r {ws.radius_mm:.0f} mm"
+        f"pcomp: {pcfg.trajectories} trajectories x {pcfg.ticks} ticks; workspace centre "
+        f"({ws.centre[0]:.1f}, {ws.centre[1]:.1f}) mm, r {ws.radius_mm:.0f} mm"
     )
-    t0 = time.monotonic()
-    dp = pcomp.delta_p_targets(
-        fk, ik, trajs, pcfg.p_limits, pcfg.batch, log, lr=pcfg.dp_lr, epochs=pcfg.dp_epochs
-    )
-    dp_seconds = time.monotonic() - t0
+    s = pcomp.ik_streams(fk, ik, trajs)
     n = len(trajs.targets)
     n_test = max(1, round(n * pcfg.test_fraction))
     n_val = max(1, round(n * pcfg.test_fraction))
     order = np.random.default_rng([cfg.seed, 11]).permutation(n)
     test_i, val_i, fit_i = order[:n_test], order[n_test : n_test + n_val], order[n_test + n_val :]
-
-    def seqs(idx: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
-        return [(dp.error[i], dp.dp[i]) for i in idx]
-
-    fit_pairs = seqs(fit_i)
-    torch.manual_seed(cfg.seed)
-    net = start or build(
-        "pcomp",
-        dp.error[fit_i].reshape(-1, 2),
-        dp.dp[fit_i].reshape(-1, dp.dp.shape[-1]),
-        spec or DEFAULT["pcomp"],
+    through = dataclasses.replace(
+        pcfg.through_fk,
+        seed=cfg.seed,
+        max_epochs=min(cfg.max_epochs, pcfg.through_fk.max_epochs),
+        max_seconds=min(cfg.max_seconds or math.inf, pcfg.through_fk.max_seconds),
+        p_limits=pcfg.p_limits,
     )
-    cfg = fine_tuning(cfg, start, "pcomp", *fit_pairs[0])
-    cfg = dataclasses.replace(cfg, max_epochs=min(cfg.max_epochs, pcfg.max_epochs))
-    hist = fit(net, fit_pairs, seqs(val_i), cfg, log, label="pcomp")
-    fam_stats = {
-        fam: {
-            "loss_start": float(dp.loss_start[trajs.family == k].mean()),
-            "loss_end": float(dp.loss_end[trajs.family == k].mean()),
-        }
-        for k, fam in enumerate(pcomp.FAMILIES)
-    }
-    test_sets = [rmse_dict("pcomp", _pooled_rmse(net, seqs(test_i)))]
+    torch.manual_seed(cfg.seed)
+    if start is not None:
+        fine_tuning(cfg, start, "pcomp", s.error[0].numpy(), s.p_md[0].numpy())
+        net = start
+        through = dataclasses.replace(through, lr=through.lr * FINE_TUNE_LR)
+    else:
+        net = compensator_net(s, spec or DEFAULT["pcomp"], pcfg.dp_std_fraction)
+    fir = pcomp.FirCompensator(FIR_TAPS, net.x_mean, net.x_std, net.y_std)
+    pcomp.fit_through_fk(fir, fir, fk, s, fit_i, val_i, through, log, label="pcomp FIR")
+    hist = pcomp.fit_through_fk(net, pcomp.net_compensator(net), fk, s, fit_i, val_i, through, log)
+
+    def mm(idx: np.ndarray, comp: pcomp.Compensator | None) -> dict[str, float]:
+        return rmse_dict("pcomp", pcomp.tracking_mm(fk, s, idx, comp, through))
+
+    test_sets = [mm(test_i, pcomp.net_compensator(net))]
+    fir_sets = [mm(test_i, fir)]
+    ik_only = mm(test_i, None)
+    keys = rmse_keys("pcomp")
     info = {
         "name": "pcomp",
-        "train_rmse": rmse_dict("pcomp", _pooled_rmse(net, fit_pairs)),
+        "train_rmse": mm(fit_i, pcomp.net_compensator(net)),
         "test_rmse_sets": test_sets,
-        "baseline": fir_baseline("pcomp", fit_fir(fit_pairs), [seqs(test_i)], test_sets),
+        "baseline": {
+            "kind": "fir",
+            "taps": FIR_TAPS,
+            "inputs": "history of the tip error E_T, 0.64 s; fitted through the FK as the net",
+            "test_rmse": fir_sets[0],
+            "test_rmse_sets": fir_sets,
+            "ratio": {k: test_sets[0][k] / fir_sets[0][k] for k in keys},
+        },
         "data": {
             **data_info(ds),
             "trajectories": n,
             "ticks": pcfg.ticks,
-            "sequences": trajs.sequences,
-            "dp_seconds": dp_seconds,
-            "dp_epochs": dp.epochs,
-            "families": fam_stats,
-            "fk_sim": fk_sim_gain(fk, ik, net, trajs.targets[test_i]),
+            "test_trajectories": int(n_test),
+            "fk_sim": {"ik_only_mm": ik_only, "fir_mm": fir_sets[0], "ppc_mm": test_sets[0]},
         },
         "command": command,
-        "x_check": dp.error[test_i[0]][:200],
+        "x_check": s.error[test_i[0], :200].double().numpy(),
         "history": dataclasses.asdict(hist),
     }
     save_checkpoint(run / "pcomp.pt", net, info)
     log(
-        f"pcomp: train {info['train_rmse']}  test {info['test_rmse_sets']}  "
-        f"FK-sim {info['data']['fk_sim']}"
+        f"pcomp: the tip through the FK, test: IK alone y_mm {ik_only['y_mm']:.3g}, "
+        f"z_mm {ik_only['z_mm']:.3g}"
     )
     log(versus_baseline("pcomp", info))
     return info
 
 
-def fk_sim_gain(fk: SeqNet, ik: SeqNet, pc: SeqNet, targets: np.ndarray) -> dict[str, float]:
-    """Tracking RMSE (mm) with FK as the simulator: IK-only vs IK + P-comp (paper §IV.B)."""
-    t = torch.as_tensor(targets, dtype=torch.float32)
-    p_md = pcomp.run_batch(ik, t)
-    t_md = pcomp.run_batch(fk, p_md)
-    p_cp = p_md + pcomp.run_batch(pc, t - t_md)
-    t_cp = pcomp.run_batch(fk, p_cp)
-    ik_only = float(torch.sqrt(torch.mean((t_md - t) ** 2)))
-    ppc = float(torch.sqrt(torch.mean((t_cp - t) ** 2)))
-    return {"ik_only_mm": ik_only, "ppc_mm": ppc}
+def compensator_net(s: pcomp.Streams, spec: NetSpec, dp_std_fraction: float) -> SeqNet:
+    """A fresh P-comp whose output starts at zero (no compensation), normalised on E_T and,
+    there being no ΔP data, on a fraction of each channel's spread in the IK's pressures."""
+    error = s.error.reshape(-1, s.error.shape[-1]).double().numpy()
+    p_std = s.p_md.reshape(-1, s.p_md.shape[-1]).double().numpy().std(axis=0)
+    net = SeqNet(
+        spec,
+        error.mean(axis=0),
+        np.maximum(error.std(axis=0), 1e-3),
+        np.zeros(len(p_std)),
+        np.maximum(dp_std_fraction * p_std, 1e-3),
+    )
+    torch.nn.init.zeros_(net.fc2.weight)
+    torch.nn.init.zeros_(net.fc2.bias)
+    return net
 
 
 def export_run(run: Path, out: Path, names: Sequence[str], log: Log = print) -> list[Path]:

@@ -90,11 +90,7 @@ def build(
             "ik_met": test_mean("ik_kpa") <= GOALS["ik_kpa"],
         },
         "pcomp": {
-            "test_rmse_kpa": infos["pcomp"]["test_rmse_sets"][0]["kpa"],
-            **{
-                k: infos["pcomp"]["data"][k]
-                for k in ("trajectories", "sequences", "dp_seconds", "families", "fk_sim")
-            },
+            k: infos["pcomp"]["data"][k] for k in ("trajectories", "test_trajectories", "fk_sim")
         }
         if "pcomp" in infos
         else None,
@@ -183,23 +179,18 @@ def markdown(rep: dict[str, Any]) -> str:
         lines.append("")
     if rep["pcomp"]:
         pc = rep["pcomp"]
+        sim = pc["fk_sim"]
         lines += [
             "## P-comp",
             "",
-            f"{pc['trajectories']} trajectories ({pc['sequences']} sequences), ΔP "
-            f"optimisation {pc['dp_seconds']:.0f} s; P-comp test RMSE "
-            f"{pc['test_rmse_kpa']:.2f} kPa.",
-            f"FK-simulated tracking on held-out trajectories: IK-only "
-            f"{pc['fk_sim']['ik_only_mm']:.2f} mm, PPC {pc['fk_sim']['ppc_mm']:.2f} mm.",
+            f"Fitted through the FK on {pc['trajectories']} target trajectories; the tip the FK "
+            f"puts the pressures at on the {pc['test_trajectories']} held out, RMSE Y / Z (mm):",
             "",
-            "| Family | ΔP loss start | ΔP loss end |",
+            "| IK alone | IK + FIR compensator | IK + P-comp |",
             "|---|---|---|",
+            f"| {_yz(sim['ik_only_mm'])} | {_yz(sim['fir_mm'])} | {_yz(sim['ppc_mm'])} |",
+            "",
         ]
-        lines += [
-            f"| {f} | {v['loss_start']:.4f} | {v['loss_end']:.4f} |"
-            for f, v in pc["families"].items()
-        ]
-        lines.append("")
     lines += ["## Cost", "", "| Net | Epochs | Seconds |", "|---|---|---|"]
     lines += [f"| {n} | {rep['epochs'].get(n, '')} | {s:.0f} |" for n, s in rep["seconds"].items()]
     lines += [f"| total | | {rep['total_seconds']:.0f} |", ""]

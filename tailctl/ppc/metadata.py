@@ -61,7 +61,9 @@ JSON keys (``format == "tailctl-model/1"``)::
                     (trained on the prediction data set: P_i paired with T_{i+10})
     data            {"fingerprint": "sha256:…", "train_sets": [...], "test_sets": [...],
                      "source": free text (e.g. "twin, domain-randomised")}
-    train_rmse      FK {"y_mm", "z_mm"}; IK/IKP/ik_gru/P-comp {"kpa"} (streaming evaluation)
+    train_rmse      FK {"y_mm", "z_mm"}; IK/IKP/ik_gru {"kpa"} (streaming evaluation);
+                    P-comp {"y_mm", "z_mm"}: the tip it leaves through the FK on its own
+                    trajectories ({"kpa"} in files made before 2026-12-24)
     test_rmse       same keys, mean over the test sets
     test_rmse_sets  list of per-test-set dicts with the same keys
     baseline        the linear FIR the net was scored against on the same split
@@ -69,7 +71,7 @@ JSON keys (``format == "tailctl-model/1"``)::
                     its history is of, "test_rmse": {same keys}, "test_rmse_sets": [...],
                     "ratio": {key: net test RMSE / FIR test RMSE}}; {} in files made
                     before the baseline existed (P-comp's FIR maps its input history, the
-                    tip error, to the optimised ΔP on P-comp's own split).
+                    tip error, to ΔP, fitted through the FK on P-comp's own split).
                     IK family, also "unseen_kpa": the test pressures' spread along the
                     directions the tip does not show (the floor of an IK that guesses their
                     mean), and, when an FK was at hand, "task_space": {"through": "fk",
@@ -127,7 +129,13 @@ def feature_names(name: str, n_channels: int = N_CHANNELS) -> tuple[list[str], l
 
 
 def rmse_keys(name: str) -> tuple[str, ...]:
-    return ("y_mm", "z_mm") if name in FK_NAMES else ("kpa",)
+    """The FKs are scored by the tip they predict, P-comp by the tip it leaves through the FK
+    (it is trained on that, `tailctl.learn.pcomp`), the IK family in kPa."""
+    return ("y_mm", "z_mm") if name in (*FK_NAMES, "pcomp") else ("kpa",)
+
+
+#: P-comps exported before 2026-12-24 were fitted to ΔP targets and report kPa.
+LEGACY_RMSE_KEYS = {"pcomp": ("kpa",)}
 
 
 def sha256_file(path: Path) -> str:
@@ -251,7 +259,11 @@ class ModelMetadata:
         state_names = ["h0", "c0"] if self.cell == "lstm" else ["h0"]
         if self.onnx.get("stream_inputs") != ["x", *state_names]:
             raise MetadataError(f"{where}: onnx.stream_inputs must be {['x', *state_names]}")
-        for key in rmse_keys(self.name):
+        keys = rmse_keys(self.name)
+        legacy = LEGACY_RMSE_KEYS.get(self.name)
+        if legacy is not None and set(legacy) <= set(self.test_rmse):
+            keys = legacy
+        for key in keys:
             if key not in self.test_rmse:
                 raise MetadataError(f"{where}: test_rmse lacks {key!r}")
 
