@@ -233,7 +233,9 @@ class PPCConfig:
     )
     # ppc-ahead: the whole PPC aims at the target this many ticks on, to make up for the lag
     # from set-point to chamber pressure that the nets (trained on measured pressure) omit.
-    ahead_ticks: int = span(1, 100, "ticks", default=8)
+    # 6 with a P-comp fitted through the FK (it makes up the pressure → tip lag itself); 8
+    # suited the P-comps fitted to ΔP targets before (docs/models.md).
+    ahead_ticks: int = span(1, 100, "ticks", default=6)
     # Task-space feedback (tailctl.ppc.feedback): the chain is identified online from the tip,
     # mocap while it is fresh (auto, mocap) or the FK estimate of the measured pressures.
     feedback: str = choice("auto", "off", "estimate", "mocap", default="auto")

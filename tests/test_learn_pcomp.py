@@ -80,7 +80,8 @@ def test_the_net_and_its_fir_each_track_better_than_the_ik_alone(nets):
     cfg = pcomp.ThroughFk(lr=0.03, batch=4, max_epochs=15, patience=15)
     net = _compensator(s)
     comp = pcomp.net_compensator(net)
-    assert float(comp(s.error).detach().abs().max()) == 0.0  # a fresh P-comp starts as no compensation
+    # A fresh P-comp starts as no compensation.
+    assert float(comp(s.error).detach().abs().max()) == 0.0
     fir = pcomp.FirCompensator(32, net.x_mean, net.x_std, net.y_std)
     alone = pcomp.tracking_mm(fk, s, test_i, None, cfg)
     for module, c in ((net, comp), (fir, fir)):

@@ -71,33 +71,42 @@ def tail_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return _csv_dataset(tmp_path_factory.mktemp("tail"), _tail_csv, 10)
 
 
+@pytest.mark.parametrize("name", ["fk", "ik"])
 def test_fine_tuning_starts_from_the_shipped_net_and_keeps_it_unless_beaten(
-    tail_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    name: str, tail_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    """Both kinds of shipped net: the FK (play front end and linear path) and the IK (Table I's
+    plain LSTM, whose read-out is refitted to the new data first)."""
+    import json
+
     run = tmp_path / "run"
-    args = ["train", "fk", "--data", str(tail_data), "--run", str(run), "--threads", "1"]
+    args = ["train", name, "--data", str(tail_data), "--run", str(run), "--threads", "1"]
     assert main([*args, "--from", str(SHIPPED_MODELS), "--max-epochs", "3"]) == 0
     printed = capsys.readouterr().out
-    start = re.search(r"fk epoch   0  the net fine-tuning starts from  val ([0-9.]+)", printed)
+    start = re.search(rf"{name} epoch   0  the net fine-tuning starts from  val ([0-9.]+)", printed)
     assert start is not None, printed
-    net, ck = load_checkpoint(run / "fk.pt")
-    assert (net.spec.hidden, net.spec.fc1) == (164, 70)  # the shipped sizes, not the recipe's
-    assert net.spec.lr == pytest.approx(0.015)
+    net, ck = load_checkpoint(run / f"{name}.pt")
+    arch = json.loads((SHIPPED_MODELS / f"{name}.json").read_text())["architecture"]
+    # The shipped net's sizes and front end, not the recipe's for a fresh net.
+    assert (net.spec.hidden, net.spec.fc1) == (arch["hidden"], arch["fc1"])
+    assert (list(net.spec.play), net.spec.taps) == (arch.get("play", []), arch.get("taps", 0))
     assert ck["history"]["best_val"] <= float(start.group(1)) + 1e-4
     assert f"--from {SHIPPED_MODELS}" in ck["command"]
     refit = re.search(
-        r"read-out refitted to this data  val ([0-9.]+)  \((kept|not better)", printed
+        rf"{name} epoch   0  read-out refitted to this data  val ([0-9.]+)  \((kept|not better)",
+        printed,
     )
-    assert refit is not None, printed
-    if refit.group(2) == "kept":  # a better read-out (FC2 refitted) is the new start
+    assert (refit is not None) == (net.linear is None), printed
+    kept = refit is not None and refit.group(2) == "kept"
+    if kept:  # a better read-out (FC2 refitted) is the new start
         assert float(refit.group(1)) < float(start.group(1))
-    shipped = warmstart.from_models(SHIPPED_MODELS, "fk").state_dict()
+    shipped = warmstart.from_models(SHIPPED_MODELS, name).state_dict()
     moved = {
         k: float((v - shipped[k]).abs().max()) for k, v in net.state_dict().items() if v.numel()
     }
     if ck["history"]["best_epoch"] == 0:  # no epoch beat the start: it is what was kept
         assert all(v == 0.0 for k, v in moved.items() if not k.startswith("fc2."))
-        assert (max(moved["fc2.weight"], moved["fc2.bias"]) > 0) == (refit.group(2) == "kept")
+        assert (max(moved["fc2.weight"], moved["fc2.bias"]) > 0) == kept
     else:
         assert max(moved.values()) > 0.0
 

@@ -148,7 +148,7 @@ def test_the_config_turns_lap_learning_on_and_off() -> None:
 
 def test_lap_learning_takes_the_square_at_85_mm_s_below_one_percent_with_mocap() -> None:
     """The shipped nets on the default twin, the default config with and without it (measured
-    1.14 % without, 0.92 % with)."""
+    0.98 % without, 0.81 % with; with the chain shipped before, 1.14 % and 0.92 %)."""
     models = load_models(models_dir(None))
     cfg = with_backend(Config(), "mock")
     case = evaluate.Case("square", 85.0)
@@ -157,4 +157,4 @@ def test_lap_learning_takes_the_square_at_85_mm_s_below_one_percent_with_mocap()
         evaluate.closed_loop(c, models, case, c.ppc.mode, feedback="mocap") for c in (cfg, without)
     ]
     learned, plain = (r.row()["nrmse_pct"] for r in runs)
-    assert learned < 1.0 < plain
+    assert learned < 1.0 and learned < plain - 0.1

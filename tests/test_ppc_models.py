@@ -155,3 +155,19 @@ def test_metadata_for_another_net(models: Path) -> None:
     shutil.copy(models / "ik.json", models / "ikp.json")
     with pytest.raises(ModelError, match="metadata is for 'ik', not 'ikp'"):
         load_net(models, "ikp")
+
+
+def test_pcomp_reports_the_tip_or_in_older_files_kpa(models: Path) -> None:
+    """P-comp is scored by the tip it leaves through the FK; a folder exported while it was
+    fitted to ΔP targets (test RMSE in kPa) still loads, one with neither is refused."""
+    path = models / "pcomp.json"
+    meta = json.loads(path.read_text())
+    assert set(meta["test_rmse"]) == {"y_mm", "z_mm"}
+    load_net(models, "pcomp")
+    meta["test_rmse"] = {"kpa": 3.84}
+    path.write_text(json.dumps(meta))
+    load_net(models, "pcomp")
+    meta["test_rmse"] = {"z_mm": 2.0}
+    path.write_text(json.dumps(meta))
+    with pytest.raises(ModelError, match="test_rmse lacks 'y_mm'"):
+        load_net(models, "pcomp")

@@ -150,7 +150,7 @@ MEANINGS: dict[str, str] = {
     # ppc
     "PPCConfig.models_dir": "folder of the PPC nets (null = the shipped models)",
     "PPCConfig.mode": "how targets become set-points; `ppc-ahead` aims the PPC `ahead_ticks` on",
-    "PPCConfig.ahead_ticks": "the set-point → tip lag that `ppc-ahead` aims ahead by",
+    "PPCConfig.ahead_ticks": "the set-point → chamber pressure lag `ppc-ahead` aims ahead by",
     "PPCConfig.feedback": (
         "the tip the task-space feedback follows: `auto` = mocap while fresh, else the estimate"
     ),
