@@ -174,3 +174,33 @@ def test_pcomp_training_stops_at_its_epoch_cap(nets, tmp_path):
     assert set(info["baseline"]["ratio"]) == {"y_mm", "z_mm"}
     sim = info["data"]["fk_sim"]
     assert set(sim) == {"ik_only_mm", "fir_mm", "ppc_mm"}
+
+
+def test_pressures_in_other_units_are_not_clamped_to_the_tails_kpa_limits(tmp_path):
+    """A data set of another device (pressures near 1, not 40–210 kPa): the limits widen to
+    what was recorded, so P-comp's figures are of its compensation, not of a clamp."""
+    from tailctl.learn import pipeline
+    from tailctl.learn.dataset import Dataset, SetData
+
+    rng = np.random.default_rng(8)
+    cfg = TrainConfig(max_epochs=3, stream_ticks=250, window_ticks=50, batch=8)
+    sets = []
+    for k in range(3):
+        kpa, tip = _synthetic_tail(1000, rng)
+        sets.append(SetData(f"set-{k}", kpa / 100.0, tip, np.full_like(kpa, np.nan)))
+    kpa, tip = sets[0].kpa, sets[0].tip
+    small = {"hidden": 16, "fc1": 12}
+    torch.manual_seed(0)
+    fk = build("fk", kpa, tip, dataclasses.replace(TABLE_I["fk"], **small))
+    fit(fk, [(kpa, tip)], [(sets[1].kpa, sets[1].tip)], cfg, log=lambda _m: None)
+    ik = build("ik", tip, kpa, dataclasses.replace(TABLE_I["ik"], **small))
+    fit(ik, [(tip, kpa)], [(sets[1].tip, sets[1].kpa)], cfg, log=lambda _m: None)
+    pipeline.save_checkpoint(tmp_path / "ik.pt", ik, {"name": "ik"})
+    through = pcomp.ThroughFk(batch=4, max_epochs=2)
+    pcfg = pipeline.PcompConfig(trajectories=12, ticks=100, through_fk=through)
+    info = pipeline.train_pcomp(
+        Dataset(sets, test=[2]), tmp_path, cfg, pcfg, "test", None, lambda _m: None, fk=fk
+    )
+    sim = info["data"]["fk_sim"]
+    for axis in ("y_mm", "z_mm"):
+        assert sim["ppc_mm"][axis] <= 1.05 * sim["ik_only_mm"][axis]

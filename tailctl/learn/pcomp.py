@@ -189,7 +189,7 @@ class ThroughFk:
     penalty: float = 1e-3
     dp_scale_kpa: float = 10.0
     clip: float = 1.0
-    p_limits: tuple[float, float] = (40.0, 210.0)
+    p_limits: tuple[float | torch.Tensor, float | torch.Tensor] = (40.0, 210.0)  # per channel
     max_dp: float = MAX_DP_KPA
     seed: int = 0
 
@@ -199,7 +199,8 @@ def _compensated_tip(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """(the FK's normalised tip with the compensator's ΔP, that ΔP) on trajectories ``idx``."""
     dp = comp(s.error[idx])
-    p = torch.clamp(s.p_md[idx] + torch.clamp(dp, -cfg.max_dp, cfg.max_dp), *cfg.p_limits)
+    lo, hi = (torch.as_tensor(v, dtype=s.p_md.dtype) for v in cfg.p_limits)
+    p = torch.clamp(s.p_md[idx] + torch.clamp(dp, -cfg.max_dp, cfg.max_dp), lo, hi)
     yn, _ = fk.forward_normalised(fk.normalise_x(p), fk.zero_state(len(idx)))
     return yn, dp
 

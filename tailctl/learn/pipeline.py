@@ -40,6 +40,8 @@ class PcompConfig:
     trajectories: int = 200
     ticks: int = 960
     test_fraction: float = 0.1
+    # The tail's valve limits (kPa), widened per channel to every recorded pressure, so a data
+    # set in other units is never clamped to a range it never reached.
     p_limits: tuple[float, float] = (40.0, 210.0)
     through_fk: pcomp.ThroughFk = dataclasses.field(default_factory=pcomp.ThroughFk)
     dp_std_fraction: float = 0.1
@@ -296,9 +298,13 @@ def train_pcomp(
     if fk is None:
         fk, _ = load_checkpoint(run / "fk.pt")
     ik, _ = load_checkpoint(run / "ik.pt")
-    tips = np.concatenate([ds.sets[i].tip for i in ds.train])
+    kpa, tips = _recorded(ds, ds.train)
     ws = pcomp.Workspace.from_tips(tips)
     trajs = pcomp.make_trajectories(pcfg.trajectories, pcfg.ticks, ws, seed=cfg.seed)
+    limits = (
+        torch.as_tensor(np.minimum(pcfg.p_limits[0], kpa.min(axis=0)), dtype=torch.float32),
+        torch.as_tensor(np.maximum(pcfg.p_limits[1], kpa.max(axis=0)), dtype=torch.float32),
+    )
     log(
         f"pcomp: {pcfg.trajectories} trajectories x {pcfg.ticks} ticks; workspace centre "
         f"({ws.centre[0]:.1f}, {ws.centre[1]:.1f}) mm, r {ws.radius_mm:.0f} mm"
@@ -314,7 +320,7 @@ def train_pcomp(
         seed=cfg.seed,
         max_epochs=min(cfg.max_epochs, pcfg.through_fk.max_epochs),
         max_seconds=min(cfg.max_seconds or math.inf, pcfg.through_fk.max_seconds),
-        p_limits=pcfg.p_limits,
+        p_limits=limits,
     )
     torch.manual_seed(cfg.seed)
     if start is not None:
