@@ -118,7 +118,8 @@ def _stuck_z(tuning: FeedbackTuning) -> tuple[float, float]:
 
 
 def test_an_axis_the_aims_cannot_move_does_not_switch_the_inversion_off() -> None:
-    tuning = FeedbackTuning(lag_ticks=LAG)
+    # One camera frame a tick here: a frame then counts as much as the estimate's one a tick.
+    tuning = FeedbackTuning(lag_ticks=LAG, mocap_noise=FeedbackTuning.noise)
     worst, gain = _stuck_z(tuning)
     assert gain >= tuning.gain_range[0]
     # Unbounded, the Z gain falls towards 0, the inversion is refused (det < 0.1) and the
@@ -167,8 +168,9 @@ def test_mocap_is_trusted_more_than_the_estimate() -> None:
     from_estimate = _steady_error("estimate", tuning)
     from_mocap = _steady_error("auto", tuning)
     assert from_mocap < 0.5 * from_estimate
-    # The leak is the whole difference: with the same pull the two learn alike.
-    same = dataclasses.replace(tuning, mocap_leak=tuning.leak)
+    # The leak and the frame's variance are the whole difference: with the same pull and the
+    # same variance (one frame a tick here) the two learn alike.
+    same = dataclasses.replace(tuning, mocap_leak=tuning.leak, mocap_noise=tuning.noise)
     assert _steady_error("auto", same) == pytest.approx(from_estimate, rel=1e-3)
 
 

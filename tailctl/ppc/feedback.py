@@ -63,7 +63,13 @@ class FeedbackTuning:
     lag_ticks: int = 8  # set-point → tip: an aim at tick j is observed at tick j
     max_mm: float = PPCConfig.feedback_max_mm  # largest correction |c − T|
     process: float = 3e-6  # random-walk variance of each parameter per tick
-    noise: float = 1e-4  # measurement variance, in (mm / 100)²
+    noise: float = 1e-4  # measurement variance, in (mm / 100)², of the estimate (one a tick)
+    #: The same for one mocap frame. A 120 Hz camera gives 2.4 frames a tick, each taken as an
+    #: independent measurement, so at the estimate's variance it learns 2.4× as fast; on an
+    #: underdamped continuum tail that identified the tail's ringing as a turn of the chain
+    #: (camera 4.47 % worst against 1.95 % with the estimate, docs/results.md). 3× keeps it
+    #: near the estimate's rate per second.
+    mocap_noise: float = 3e-4
     prior: float = 1e-2  # initial parameter variance
     leak: float = 1e-3  # pull towards the identity per update from the estimate (one a tick)
     mocap_leak: float = 3e-4  # the same per mocap frame: the truth needs less of a prior
@@ -258,7 +264,7 @@ class TipFeedback:
         self._est_tick[row] = tick
         if self.source == "estimate":
             y, z = ey + self._offset[0], ez + self._offset[1]
-            self._learn(tick, y, z, self.tuning.leak)
+            self._learn(tick, y, z, self.tuning.leak, self.tuning.noise)
             if self.laps is not None:
                 self.laps.learn(tick, (y, z))
 
@@ -285,11 +291,11 @@ class TipFeedback:
             (ey, ez), (oy, oz), h = self._est[row], self._offset, self.tuning.handover
             self._offset = (oy + h * (y - ey - oy), oz + h * (z - ez - oz))
         if self.setting in ("auto", "mocap"):
-            self._learn(tick, y, z, self.tuning.mocap_leak)
+            self._learn(tick, y, z, self.tuning.mocap_leak, self.tuning.mocap_noise)
             if self.laps is not None:
                 self.laps.learn(tick, (y, z))
 
-    def _learn(self, tick: int, y: float, z: float, leak: float) -> None:
+    def _learn(self, tick: int, y: float, z: float, leak: float, noise: float) -> None:
         """One Kalman step of theta on the pair (aim at ``tick``, tip (y, z))."""
         row = tick % _HISTORY
         if self._aimed[row] != tick or self._clipped[row]:
@@ -299,7 +305,7 @@ class TipFeedback:
         k0 = c[0] * f0 + c[1] * f1 + c[2]  # cov · phi
         k1 = c[3] * f0 + c[4] * f1 + c[5]
         k2 = c[6] * f0 + c[7] * f1 + c[8]
-        inv = 1.0 / (self.tuning.noise + f0 * k0 + f1 * k1 + k2)
+        inv = 1.0 / (noise + f0 * k0 + f1 * k1 + k2)
         g0, g1, g2 = k0 * inv, k1 * inv, k2 * inv  # the gain
         t00, t01, t10, t11, t20, t21 = t
         ey = y / _SCALE - (f0 * t00 + f1 * t10 + t20)
