@@ -324,7 +324,7 @@ def train_pcomp(
     )
     torch.manual_seed(cfg.seed)
     if start is not None:
-        fine_tuning(cfg, start, "pcomp", s.error[0].numpy(), s.p_md[0].numpy())
+        fine_tuning(cfg, start, "pcomp", s.error[0].numpy(), s.p_md[0].numpy())  # checks sizes
         net = start
         through = dataclasses.replace(through, lr=through.lr * FINE_TUNE_LR)
     else:
