@@ -64,29 +64,32 @@ def _pooled_rmse(net: SeqNet, pairs: Sequence[tuple[np.ndarray, np.ndarray]]) ->
 def fir_baseline(
     name: str,
     fir: Fir,
-    test_groups: Sequence[Sequence[tuple[np.ndarray, np.ndarray]]],
+    test_pairs: Sequence[tuple[np.ndarray, np.ndarray]],
     net_test_sets: Sequence[dict[str, float]],
 ) -> dict[str, Any]:
     """The linear FIR on the net's own input history (fitted on the net's training split),
-    scored on the net's test split.
+    scored on each of the net's test sets."""
+    sets = [rmse_dict(name, rmse_per_output(fir.predict(x), y)) for x, y in test_pairs]
+    return baseline_entry(name, "history of the net's inputs, 0.64 s", sets, net_test_sets)
 
-    Each test group is one test set of the net: one recorded set, or P-comp's held-out
-    trajectories (pooled over them, as the net's figure is).
-    """
-    sets = []
-    for group in test_groups:
-        sq = [rmse_per_output(fir.predict(x), y) ** 2 * len(x) for x, y in group]
-        pooled = np.sqrt(np.sum(sq, axis=0) / sum(len(x) for x, _ in group))
-        sets.append(rmse_dict(name, pooled))
+
+def baseline_entry(
+    name: str,
+    inputs: str,
+    fir_sets: Sequence[dict[str, float]],
+    net_test_sets: Sequence[dict[str, float]],
+) -> dict[str, Any]:
+    """A net's ``baseline`` metadata: its FIR's test figures per set, their mean, and the
+    net's mean over the FIR's, per key."""
     keys = rmse_keys(name)
-    fir_mean = {k: float(np.mean([s[k] for s in sets])) for k in keys}
+    fir_mean = {k: float(np.mean([s[k] for s in fir_sets])) for k in keys}
     net_mean = {k: float(np.mean([s[k] for s in net_test_sets])) for k in keys}
     return {
         "kind": "fir",
         "taps": FIR_TAPS,
-        "inputs": "history of the net's inputs, 0.64 s",
+        "inputs": inputs,
         "test_rmse": fir_mean,
-        "test_rmse_sets": sets,
+        "test_rmse_sets": list(fir_sets),
         "ratio": {k: net_mean[k] / fir_mean[k] for k in keys},
     }
 
@@ -254,7 +257,7 @@ def train_recorded(
     hist = fit(net, fit_pairs, train_pairs, cfg, log, name, val_from, weight)
     test_sets = [rmse_dict(name, stream_rmse(net, x, y)) for x, y in test_pairs]
     fir = fit_fir(train_pairs)
-    baseline = fir_baseline(name, fir, [[p] for p in test_pairs], test_sets)
+    baseline = fir_baseline(name, fir, test_pairs, test_sets)
     if recorded is not None:
         tip_basis = observable.tip_directions(*recorded)
         mean = np.concatenate([y for _, y in train_pairs]).mean(axis=0)
@@ -339,19 +342,16 @@ def train_pcomp(
     test_sets = [mm(test_i, pcomp.net_compensator(net))]
     fir_sets = [mm(test_i, fir)]
     ik_only = mm(test_i, None)
-    keys = rmse_keys("pcomp")
     info = {
         "name": "pcomp",
         "train_rmse": mm(fit_i, pcomp.net_compensator(net)),
         "test_rmse_sets": test_sets,
-        "baseline": {
-            "kind": "fir",
-            "taps": FIR_TAPS,
-            "inputs": "history of the tip error E_T, 0.64 s; fitted through the FK as the net",
-            "test_rmse": fir_sets[0],
-            "test_rmse_sets": fir_sets,
-            "ratio": {k: test_sets[0][k] / fir_sets[0][k] for k in keys},
-        },
+        "baseline": baseline_entry(
+            "pcomp",
+            "history of the tip error E_T, 0.64 s; fitted through the FK as the net",
+            fir_sets,
+            test_sets,
+        ),
         "data": {
             **data_info(ds),
             "trajectories": n,
