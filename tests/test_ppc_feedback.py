@@ -73,6 +73,59 @@ def test_off_leaves_every_aim_alone() -> None:
     assert errors[-loop:].mean() == pytest.approx(errors[:loop].mean(), rel=0.05)
 
 
+class ResonantPlant:
+    """A lightly damped tail (a 3.5 Hz mode, ζ 0.1, on each axis) whose lag is ``extra``
+    ticks longer than the feedback's: the tip follows the aim through the mode."""
+
+    def __init__(self, extra: int, hz: float = 3.5, zeta: float = 0.1) -> None:
+        w, dt, n = 2 * math.pi * hz, 0.02, 200
+        a = np.array([[0.0, 1.0], [-w * w, -2 * zeta * w]])
+        step, self.a, self.b = np.eye(2) + a * dt / n, np.eye(2), np.zeros(2)
+        for _ in range(n):  # the held input's exact map over a tick, to a 1/n step
+            self.b = step @ self.b + np.array([0.0, w * w]) * dt / n
+            self.a = step @ self.a
+        self.extra, self.state = extra, np.zeros((2, 2))
+
+    def tip(self, aim: np.ndarray) -> np.ndarray:
+        for k in range(2):
+            self.state[k] = self.a @ self.state[k] + self.b * aim[k]
+        return self.state[:, 0].copy()
+
+
+def _ringing_error(tuning: FeedbackTuning) -> tuple[float, bool]:
+    """RMS tip error (mm) of the fifth lap of a circle with a camera on `ResonantPlant`, and
+    whether the feedback found the loop ringing."""
+    fb, plant, rng = TipFeedback("auto", tuning), ResonantPlant(extra=4), np.random.default_rng(0)
+    targets = np.concatenate([circle(speed_mm_s=75.0)] * 5)
+    aims: dict[int, np.ndarray] = {}
+    errors = []
+    for tick in range(len(targets) - LAG):
+        aims[tick + LAG] = fb.aim(tick + LAG, targets[tick + LAG])
+        if tick - plant.extra in aims:
+            y = plant.tip(aims[tick - plant.extra])
+            fb.observe(tick, y)
+            fb.mocap(tick, y + rng.normal(0.0, 0.2, 2), now=tick)
+            errors.append(np.linalg.norm(y - targets[tick]))
+    lap = len(circle(speed_mm_s=75.0))
+    return float(np.sqrt(np.mean(np.square(errors[-lap:])))), fb.ringing
+
+
+def test_a_loop_that_rings_learns_from_smoothed_pairs_and_stops_ringing() -> None:
+    tuning = FeedbackTuning(lag_ticks=LAG)
+    error, ringing = _ringing_error(tuning)
+    # Without the detector the model moves with the mode and the loop sustains it.
+    deaf_error, deaf_ringing = _ringing_error(dataclasses.replace(tuning, ring_mm=math.inf))
+    assert not deaf_ringing and deaf_error > 20.0
+    assert ringing and error < 1.0
+
+
+def test_a_tail_that_does_not_ring_learns_from_every_pair() -> None:
+    fb = TipFeedback("auto", FeedbackTuning(lag_ticks=LAG))
+    errors = _track(fb, SHRUNK_TURNED, circle(speed_mm_s=75.0), loops=4, mocap=True)
+    assert not fb.ringing and fb.figures()["ringing"] is False
+    assert errors[-len(circle(speed_mm_s=75.0)) :].mean() < 0.5
+
+
 def test_the_correction_is_bounded() -> None:
     hopeless = AffinePlant(np.eye(2) * 0.2, np.array([60.0, 0.0]))
     fb = TipFeedback("estimate", FeedbackTuning(lag_ticks=LAG, max_mm=15.0))

@@ -208,6 +208,8 @@ def _corrupt(data: dict, how: str) -> bytes | None:
         learned["handover_mm"] = ["0", "1"]
     elif how == "saved_at":
         del data["saved_at"]
+    elif how == "ringing":
+        learned["ringing"] = "yes"
     elif how == "folder":
         return None
     return json.dumps(data).encode()
@@ -225,6 +227,7 @@ def _corrupt(data: dict, how: str) -> bytes | None:
         ("short", "corrupt: learned needs theta[6], cov[9], handover_mm[2]"),
         ("text", "corrupt: learned needs theta[6], cov[9], handover_mm[2]"),
         ("saved_at", "corrupt: saved_at is not a time"),
+        ("ringing", "corrupt: learned.ringing is not true or false"),
         ("folder", "unreadable: Is a directory"),
     ],
 )
@@ -247,6 +250,29 @@ def test_a_corrupt_or_unreadable_state_is_refused_with_one_warning(
     fb = pipeline.feedback
     assert isinstance(fb, TipFeedback)
     assert fb.learned() == TipFeedback("auto", fb.tuning).learned()  # the identity, untouched
+
+
+def test_a_tail_that_rang_is_known_to_ring_after_a_restart(
+    cfg: Config, models: Models, tmp_path: Path
+) -> None:
+    """Whether the loop rang on this tail is kept (it then learns from low-passed pairs from
+    the first tick); a file from before the ringing detector loads as a tail that did not."""
+    path = tmp_path / FILENAME
+    memory = _memory(cfg, pipeline_from_config(cfg, models), path)
+    data = _saved_state(memory)
+    assert data["learned"]["ringing"] is False
+    fb = memory.feedback
+    fb.restore(dataclasses.replace(fb.learned(), ringing=True))
+    assert memory.save(now=2_000.0)
+    for ringing in (True, False):
+        if not ringing:  # the same file as an older daemon wrote it
+            old = json.loads(path.read_text())
+            del old["learned"]["ringing"]
+            path.write_text(json.dumps(old))
+        pipeline = pipeline_from_config(cfg, models)
+        assert _memory(cfg, pipeline, path).load() is True
+        assert isinstance(pipeline.feedback, TipFeedback)
+        assert pipeline.feedback.ringing is ringing
 
 
 def test_the_state_is_written_atomically_and_a_failed_write_keeps_the_old_one(

@@ -23,6 +23,13 @@ measured pressures (on the quadruped). The estimate cannot see the nets' own mod
 while mocap runs the difference mocap − estimate is tracked, and the estimate is corrected by
 it after mocap drops out: the hand-over keeps what mocap taught instead of jumping.
 
+The model is learned from every tick's pair (aim, tip) until the loop rings: on a lightly
+damped tail the tip's ringing moves the model, whose aims feed it back, and with a camera
+and another tail's models the loop sustained 11–17 mm RMS at the tail's mode (continuum tails
+3 and 7). A loop whose innovation stays loud above ≈ 3 Hz for 2 s has rung; from then on it
+learns from the pairs low-passed (aim and tip alike, so the affine fit is unchanged), which
+no longer carry the mode (`FeedbackTuning.ring_mm`).
+
 On a path that repeats, `tailctl.ppc.laps` adds what the affine model cannot represent: a
 correction per phase of the lap, learned from the earlier laps' error (``laps``).
 
@@ -64,11 +71,10 @@ class FeedbackTuning:
     max_mm: float = PPCConfig.feedback_max_mm  # largest correction |c − T|
     process: float = 3e-6  # random-walk variance of each parameter per tick
     noise: float = 1e-4  # measurement variance, in (mm / 100)², of the estimate (one a tick)
-    #: The same for one mocap frame. A 120 Hz camera gives 2.4 frames a tick, each taken as an
-    #: independent measurement, so at the estimate's variance it learns 2.4× as fast; on an
-    #: underdamped continuum tail that identified the tail's ringing as a turn of the chain
-    #: (camera 4.47 % worst against 1.95 % with the estimate, docs/results.md). 3× keeps it
-    #: near the estimate's rate per second.
+    #: The same for a mocap frame (the daemon hands the newest one a tick). The camera sees the
+    #: tip's ringing, which the estimate from the pressures smooths away: on an underdamped
+    #: continuum tail, learning at the estimate's variance took the tail's ringing for a turn
+    #: of the chain (camera 4.47 % worst against 1.95 % with the estimate, docs/results.md).
     mocap_noise: float = 3e-4
     prior: float = 1e-2  # initial parameter variance
     leak: float = 1e-3  # pull towards the identity per update from the estimate (one a tick)
@@ -82,6 +88,17 @@ class FeedbackTuning:
     #: the raw targets. So does a hold, whose one aim cannot tell a gain from an offset.
     gain_range: tuple[float, float] = (0.4, 1.6)
     max_cross: float = 0.5
+    #: Ringing (the module's docstring): the innovation's part above a one-pole average at
+    #: ``ring_smooth`` a tick, RMS over ≈ 1 s, over ``ring_mm`` for ``ring_ticks`` in a row.
+    #: On the tip error that measure is ≤ 0.9 mm on the twin's tails and 11–17 mm in
+    #: the continuum's ringing loop (docs/results.md). Then the pairs are low-passed by two
+    #: stages of ``smooth`` a tick (≈ 1 Hz).
+    ring_mm: float = 3.0
+    ring_ticks: int = 100  # … for this many ticks in a row: a start or a corner is shorter
+    ring_smooth: float = 0.3
+    smooth: float = 0.118
+    smooth_settle: int = 30  # ticks of consecutive pairs before a smoothed pair is used
+    smooth_leak: float = 7e-4  # the pull towards the identity per smoothed pair (one a tick)
 
 
 @dataclass(frozen=True)
@@ -89,12 +106,18 @@ class Learned:
     """What the feedback knows of the tail rather than of a path: the identified chain
     (theta, row-major 3 × 2 with rows c_y, c_z, 1, in units of `_SCALE`), how sure it is of it
     (the Kalman covariance, row-major 3 × 3: a restored model moves as slowly as the one that
-    was running) and mocap − estimate (the estimator's error on this tail, for the hand-over).
+    was running), mocap − estimate (the estimator's error on this tail, for the hand-over) and
+    whether the loop has rung on it (it learns from low-passed pairs).
     """
 
     theta: tuple[float, ...]
     cov: tuple[float, ...]
     handover_mm: tuple[float, float]
+    ringing: bool = False
+
+
+#: A `Learned` as the tick reads it: the model pair, the hand-over offset, ringing.
+_Restored = tuple[tuple[list[float], list[float]], tuple[float, float], bool]
 
 
 def implausible(learned: Learned, tuning: FeedbackTuning) -> str | None:
@@ -171,8 +194,16 @@ class TipFeedback:
         self._now = 0  # the newest tick seen
         self._mocap_last = (0.0, 0.0)
         self._offset = (0.0, 0.0)  # mocap − estimate, for the hand-over
+        # The ringing detector (the innovation's slow average, y and z, and its power above
+        # it) and the two-stage low-pass of the pairs (f0, f1, y, z twice) with its last tick.
+        self._ring = [0.0, 0.0, 0.0, 0.0]  # and the ticks it has been loud
+        self._ringing = False
+        self._listened = -1  # the newest tick the detector heard
+        self._smooth = [0.0] * 8
+        self._smooth_tick = -2
+        self._smooth_n = 0
         # A `Learned` to take up at the next reset, as the lists and tuple the tick reads.
-        self._restore: tuple[tuple[list[float], list[float]], tuple[float, float]] | None = None
+        self._restore: _Restored | None = None
 
     # ------------------------------------------------------------------ aiming
 
@@ -192,25 +223,30 @@ class TipFeedback:
         """What is learned of the tail now. Safe from another thread: the tick replaces the
         model pair and the offset tuple on every update, never changes one in place."""
         theta, cov = self._model
-        return Learned(tuple(theta), tuple(cov), self._offset)
+        return Learned(tuple(theta), tuple(cov), self._offset, self._ringing)
 
     def restore(self, learned: Learned) -> None:
         """Go on from ``learned`` (checked by `implausible`) instead of the identity; only
         while no tick runs (before the loop starts)."""
         self._model = (list(learned.theta), list(learned.cov))
         self._offset = learned.handover_mm
+        self._ringing = learned.ringing
 
     def restore_at_reset(self, learned: Learned) -> None:
         """`restore` at the next `reset` (the daemon resets on resume), from another thread:
         the model never changes under a path in flight."""
-        self._restore = ((list(learned.theta), list(learned.cov)), learned.handover_mm)
+        self._restore = (
+            (list(learned.theta), list(learned.cov)),
+            learned.handover_mm,
+            learned.ringing,
+        )
 
     def reset(self) -> None:
         """A pause or a gap: the aims no longer continue; what was learned of the tail stays
         (or what `restore_at_reset` handed over replaces it), what was learned of the path (the
         lap corrections) does not."""
         if self._restore is not None:
-            (self._model, self._offset), self._restore = self._restore, None
+            (self._model, self._offset, self._ringing), self._restore = self._restore, None
         self._aimed = [-1] * _HISTORY
         self._est_tick = [-1] * _HISTORY
         if self.laps is not None:
@@ -295,12 +331,68 @@ class TipFeedback:
             if self.laps is not None:
                 self.laps.learn(tick, (y, z))
 
+    @property
+    def ringing(self) -> bool:
+        """The loop has rung on this tail: the model learns from low-passed pairs."""
+        return self._ringing
+
     def _learn(self, tick: int, y: float, z: float, leak: float, noise: float) -> None:
-        """One Kalman step of theta on the pair (aim at ``tick``, tip (y, z))."""
+        """Learn from the pair (aim at ``tick``, tip (y, z)): itself, or once the loop has
+        rung, its low-passed form."""
         row = tick % _HISTORY
         if self._aimed[row] != tick or self._clipped[row]:
+            self._smooth_tick = -2  # the low-pass restarts after the gap or the clipped aim
             return  # no aim for that tick (a gap, too long ago), or one the tail could not follow
         f0, f1 = self._aims[row]  # the regressor is (f0, f1, 1)
+        y, z = y / _SCALE, z / _SCALE
+        if self._ringing:
+            self._learn_smoothed(tick, f0, f1, y, z)
+            return
+        if tick > self._listened:
+            self._listened = tick
+            self._listen(f0, f1, y, z)
+        self._update(f0, f1, y, z, leak, noise)
+
+    def _learn_smoothed(self, tick: int, f0: float, f1: float, y: float, z: float) -> None:
+        """One step of the two-stage low-pass of the pairs a tick (a missing tick or three
+        hold the last pair, a longer gap restarts it), and once it has settled, learning from
+        its output."""
+        last = self._smooth_tick
+        if tick <= last:
+            return  # a second frame of a tick already in the low-pass
+        s = self._smooth
+        steps = tick - last
+        if steps > 4:
+            self._smooth = s = [f0, f1, y, z, f0, f1, y, z]
+            self._smooth_n, steps = 0, 1
+        a = self.tuning.smooth
+        for _ in range(steps):
+            for i, v in enumerate((f0, f1, y, z)):
+                s[i] += a * (v - s[i])
+                s[i + 4] += a * (s[i] - s[i + 4])
+        self._smooth_tick = tick
+        self._smooth_n += 1
+        if self._smooth_n >= self.tuning.smooth_settle:
+            self._update(s[4], s[5], s[6], s[7], self.tuning.smooth_leak, self.tuning.noise)
+
+    def _listen(self, f0: float, f1: float, y: float, z: float) -> None:
+        """The ringing detector: the RMS over ≈ 1 s of the innovation above its slow average."""
+        t = self._model[0]
+        ey = y - (f0 * t[0] + f1 * t[2] + t[4])
+        ez = z - (f0 * t[1] + f1 * t[3] + t[5])
+        r, a = self._ring, self.tuning.ring_smooth
+        r[0] += a * (ey - r[0])
+        r[1] += a * (ez - r[1])
+        hy, hz = ey - r[0], ez - r[1]
+        r[2] += 0.02 * (hy * hy + hz * hz - r[2])
+        loud = r[2] * _SCALE * _SCALE > self.tuning.ring_mm * self.tuning.ring_mm
+        r[3] = r[3] + 1.0 if loud else 0.0
+        if r[3] >= self.tuning.ring_ticks:
+            self._ringing = True
+
+    def _update(self, f0: float, f1: float, y: float, z: float, leak: float, noise: float) -> None:
+        """One Kalman step of theta on the regressor (f0, f1, 1) and the tip (y, z), in units
+        of `_SCALE`."""
         t, c = self._model
         k0 = c[0] * f0 + c[1] * f1 + c[2]  # cov · phi
         k1 = c[3] * f0 + c[4] * f1 + c[5]
@@ -308,8 +400,8 @@ class TipFeedback:
         inv = 1.0 / (noise + f0 * k0 + f1 * k1 + k2)
         g0, g1, g2 = k0 * inv, k1 * inv, k2 * inv  # the gain
         t00, t01, t10, t11, t20, t21 = t
-        ey = y / _SCALE - (f0 * t00 + f1 * t10 + t20)
-        ez = z / _SCALE - (f0 * t01 + f1 * t11 + t21)
+        ey = y - (f0 * t00 + f1 * t10 + t20)
+        ez = z - (f0 * t01 + f1 * t11 + t21)
         # The update, then towards the prior: A ← A + leak (I − A), the offsets towards zero.
         keep = 1.0 - leak
         a00 = (t00 + g0 * ey) * keep + leak
@@ -360,7 +452,9 @@ class TipFeedback:
             "gain": [[round(t00, 3), round(t10, 3)], [round(t01, 3), round(t11, 3)]],
             "offset_mm": [round(t20 * _SCALE, 2), round(t21 * _SCALE, 2)],
             "handover_mm": [round(v, 2) for v in self._offset],
+            "ringing": self._ringing,
             "laps": None if self.laps is None else self.laps.figures(),
             "mocap_accepted": self.mocap_accepted,
-            "mocap_dropped": dict(self.mocap_dropped),
+            # Only the reasons that happened, as the net's counters: STATUS is one datagram.
+            "mocap_dropped": {k: n for k, n in self.mocap_dropped.items() if n},
         }

@@ -194,10 +194,13 @@ class FeedbackMemory:
         )
         if theta is None or cov is None or handover is None:
             return self._refuse("corrupt", "learned needs theta[6], cov[9], handover_mm[2]")
+        ringing = got.get("ringing", False)  # files from before the ringing detector lack it
+        if not isinstance(ringing, bool):
+            return self._refuse("corrupt", "learned.ringing is not true or false")
         saved_at = data.get("saved_at")
         if not isinstance(saved_at, int | float) or not math.isfinite(saved_at):
             return self._refuse("corrupt", "saved_at is not a time")
-        learned = Learned(theta, cov, (handover[0], handover[1]))
+        learned = Learned(theta, cov, (handover[0], handover[1]), ringing)
         why = implausible(learned, self.feedback.tuning)
         if why is not None:
             return self._refuse("corrupt", why)
@@ -266,6 +269,7 @@ class FeedbackMemory:
                     "theta": list(learned.theta),
                     "cov": list(learned.cov),
                     "handover_mm": list(learned.handover_mm),
+                    "ringing": learned.ringing,
                 },
             }
             text = (json.dumps(data, indent=1) + "\n").encode()
