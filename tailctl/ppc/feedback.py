@@ -26,7 +26,7 @@ it after mocap drops out: the hand-over keeps what mocap taught instead of jumpi
 The model is learned from every tick's pair (aim, tip) until the loop rings: on a lightly
 damped tail the tip's ringing moves the model, whose aims feed it back, and with a camera
 and another tail's models the loop sustained 11–17 mm RMS at the tail's mode (continuum tails
-3 and 7). A loop whose innovation stays loud above ≈ 3 Hz for 2 s has rung; from then on it
+3 and 7). A loop whose innovation stays loud above ≈ 3 Hz for 3 s has rung; from then on it
 learns from the pairs low-passed (aim and tip alike, so the affine fit is unchanged), which
 no longer carry the mode (`FeedbackTuning.ring_mm`).
 
@@ -88,13 +88,14 @@ class FeedbackTuning:
     #: the raw targets. So does a hold, whose one aim cannot tell a gain from an offset.
     gain_range: tuple[float, float] = (0.4, 1.6)
     max_cross: float = 0.5
-    #: Ringing (the module's docstring): the innovation's part above a one-pole average at
-    #: ``ring_smooth`` a tick, RMS over ≈ 1 s, over ``ring_mm`` for ``ring_ticks`` in a row.
-    #: On the tip error that measure is ≤ 0.9 mm on the twin's tails and 11–17 mm in
-    #: the continuum's ringing loop (docs/results.md). Then the pairs are low-passed by two
-    #: stages of ``smooth`` a tick (≈ 1 Hz).
-    ring_mm: float = 3.0
-    ring_ticks: int = 100  # … for this many ticks in a row: a start or a corner is shorter
+    #: Ringing (the module's docstring): the innovation through two stages of a high-pass (the
+    #: signal less its one-pole average at ``ring_smooth`` a tick, ≈ 3 Hz), RMS over ≈ 1 s,
+    #: over ``ring_mm`` for ``ring_ticks`` in a row. On the twin's tails a start or the bucket
+    #: pick stays above 4 mm for at most 52 ticks; the continuum's ringing loop stays above it
+    #: (docs/results.md). Then the pairs are low-passed by two stages of ``smooth`` a tick
+    #: (≈ 1 Hz).
+    ring_mm: float = 4.0
+    ring_ticks: int = 150  # … for this many ticks in a row: a start or a big move is shorter
     ring_smooth: float = 0.3
     smooth: float = 0.118
     smooth_settle: int = 30  # ticks of consecutive pairs before a smoothed pair is used
@@ -194,9 +195,10 @@ class TipFeedback:
         self._now = 0  # the newest tick seen
         self._mocap_last = (0.0, 0.0)
         self._offset = (0.0, 0.0)  # mocap − estimate, for the hand-over
-        # The ringing detector (the innovation's slow average, y and z, and its power above
-        # it) and the two-stage low-pass of the pairs (f0, f1, y, z twice) with its last tick.
-        self._ring = [0.0, 0.0, 0.0, 0.0]  # and the ticks it has been loud
+        # The ringing detector: the first high-pass stage's average (y, z), the power, the
+        # ticks it has been loud, the second stage's average (y, z). Then the two-stage
+        # low-pass of the pairs (f0, f1, y, z twice) with its last tick.
+        self._ring = [0.0] * 6
         self._ringing = False
         self._listened = -1  # the newest tick the detector heard
         self._smooth = [0.0] * 8
@@ -376,7 +378,7 @@ class TipFeedback:
             self._update(s[4], s[5], s[6], s[7], self.tuning.smooth_leak, self.tuning.noise)
 
     def _listen(self, f0: float, f1: float, y: float, z: float) -> None:
-        """The ringing detector: the RMS over ≈ 1 s of the innovation above its slow average."""
+        """The ringing detector: the RMS over ≈ 1 s of the innovation, high-passed twice."""
         t = self._model[0]
         ey = y - (f0 * t[0] + f1 * t[2] + t[4])
         ez = z - (f0 * t[1] + f1 * t[3] + t[5])
@@ -384,6 +386,9 @@ class TipFeedback:
         r[0] += a * (ey - r[0])
         r[1] += a * (ez - r[1])
         hy, hz = ey - r[0], ez - r[1]
+        r[4] += a * (hy - r[4])
+        r[5] += a * (hz - r[5])
+        hy, hz = hy - r[4], hz - r[5]
         r[2] += 0.02 * (hy * hy + hz * hz - r[2])
         loud = r[2] * _SCALE * _SCALE > self.tuning.ring_mm * self.tuning.ring_mm
         r[3] = r[3] + 1.0 if loud else 0.0
