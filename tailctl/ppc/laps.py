@@ -85,7 +85,9 @@ class LapLearner:
         """Record the target aimed at for ``tick`` and return the correction for that aim
         (the period is searched for in `learn`)."""
         row = tick % self._size
-        self._targets[row] = target
+        targets = self._targets
+        targets[row, 0] = target[0]  # two scalars: a row from a tuple costs 3× as much
+        targets[row, 1] = target[1]
         self._target_tick[row] = tick
         self._aimed[row] = target
         self._aimed_tick[row] = tick
@@ -179,10 +181,11 @@ class LapLearner:
         if self._clipped[centre % size]:
             return
         n, sy, sz = 0, 0.0, 0.0
+        error_tick, errors = self._error_tick, self._errors
         for k in range(centre - half, centre + half + 1):
             r = k % size
-            if self._error_tick[r] == k:
-                ey, ez = self._errors[r]
+            if error_tick[r] == k:
+                ey, ez = errors[r]
                 n, sy, sz = n + 1, sy + ey, sz + ez
         if n <= half:
             return
