@@ -10,9 +10,12 @@ from __future__ import annotations
 import warnings
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import nn
 
+from tailctl.learn import export as ex
+from tailctl.learn.nets import NetSpec, build
 from tailctl.ppc import metadata as md
 
 torch.set_num_threads(1)
@@ -153,6 +156,22 @@ def export_set(
     for k, name in enumerate(md.NAMES):
         hidden, fc1 = sizes.get(name, (8, 6))
         export_net(directory, name, hidden, fc1, "gru" if name == "ik_gru" else "lstm", seed + k)
+    return directory
+
+
+def export_seqnet(directory: Path, spec: NetSpec, seed: int = 0) -> Path:
+    """An FK as the trainer's `SeqNet` with ``spec``'s front end (play operators, linear path)
+    and cell, random weights, written by the trainer's exporter into ``directory``."""
+    rng = np.random.default_rng(seed)
+    x = P_MEAN + rng.normal(0.0, P_STD, (200, 10))
+    y = rng.normal(T_MEAN, T_STD, (200, 2))
+    torch.manual_seed(seed)
+    net = build("fk", x, y, spec)
+    with torch.no_grad():
+        for p in net.parameters():  # outputs of about their std: tens of mm
+            p.normal_(0.0, p.shape[-1] ** -0.5)
+    rmse = {"y_mm": 1.0, "z_mm": 1.0}
+    ex.export(net, "fk", directory, x[:50], {"fingerprint": "sha256:test"}, rmse, [rmse], "test")
     return directory
 
 

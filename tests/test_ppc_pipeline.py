@@ -2,14 +2,23 @@
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
+import onnx
 import pytest
-from ppc_nets import export_set
+from onnx import helper, numpy_helper
+from ppc_nets import export_seqnet, export_set
 
+from tailctl.learn.nets import DEFAULT
 from tailctl.learn.ridge import fit_ridge
+from tailctl.ppc import chain
+from tailctl.ppc.chain import FusedChain, SeparateChain, lean_stream, net_stream
+from tailctl.ppc.lean import lean_net
+from tailctl.ppc.models import SHIPPED_MODELS, LoadedNet, load_net, open_session
 from tailctl.ppc.pipeline import Pipeline, PipelineError, load_models
 from tailctl.ppc.stream import StreamingSession
 
@@ -268,6 +277,198 @@ def test_an_unknown_graph_shape_is_spliced_unchanged(models_dir: Path) -> None:
         np.testing.assert_allclose(fused.step(t, t).p_cp, want, atol=1e-4)
         differs |= not np.allclose(plain.step(t, t).p_cp, want, atol=1e-3)
     assert differs  # the ReLU changed the function, and the fused graph kept it
+
+
+@pytest.fixture(scope="module")
+def shipped() -> dict[str, LoadedNet]:
+    return {n: load_net(SHIPPED_MODELS, n) for n in ("ik", "fk", "pcomp", "estimator")}
+
+
+def _turning_circle(n: int, radius: float) -> np.ndarray:
+    """A circle that turns back halfway, so every pressure the IK makes of it reverses."""
+    k = np.minimum(np.arange(n), n - np.arange(n)) / 12
+    return radius * np.stack((np.cos(k), np.sin(k)), axis=1)
+
+
+def _turned(net: LoadedNet, x: np.ndarray) -> set[float]:
+    """The play half-widths of ``net`` whose operator moved both ways on some input of x."""
+    xn = (x - net.meta.norm("input_mean")) / net.meta.norm("input_std")
+    turned = set()
+    for r in net.meta.architecture["play"]:
+        z = np.zeros(xn.shape[1])
+        up = down = np.zeros(xn.shape[1], bool)
+        for row in xn:
+            new = np.maximum(row - r, np.minimum(row + r, z))
+            up, down, z = up | (new > z), down | (new < z), new
+        if (up & down).any():
+            turned.add(r)
+    return turned
+
+
+def _same_ticks(a: FusedChain, b: SeparateChain, path: np.ndarray) -> np.ndarray:
+    """Asserts both chains give the same set-points, IK pressures and FK tips (1e-3 kPa, mm)
+    on ``path``; returns the IK pressures."""
+    p_md = []
+    for t in path:
+        got, want = a.step(t, t), b.step(t, t)
+        np.testing.assert_allclose(got.p_cp, want.p_cp, atol=1e-3)
+        np.testing.assert_allclose(got.p_md, want.p_md, atol=1e-3)
+        np.testing.assert_allclose(got.t_md, want.t_md, atol=1e-3)
+        p_md.append(want.p_md)
+    return np.array(p_md)
+
+
+def _replaced(net: LoadedNet, proto: onnx.ModelProto) -> LoadedNet:
+    return dataclasses.replace(net, proto=proto, session=open_session(proto.SerializeToString()))
+
+
+def test_lean_fusion_folds_the_shipped_front_end_fk(shipped: dict[str, LoadedNet]) -> None:
+    """The shipped FK's play operators and linear path fold and its LSTM, read out by zeros,
+    goes: same set-points as the separate sessions over 240 ticks that fill the FIR's
+    history and turn play operators of every width."""
+    ik, fk, pcomp = (shipped[n] for n in ("ik", "fk", "pcomp"))
+    fused = FusedChain(ik, fk, pcomp, LO, HI)
+    assert fused.folded == ("ik", "fk", "pcomp")
+    ops = Counter(n.op_type for n in fused.proto.graph.node)
+    assert ops["LSTM"] == 2 and "Slice" not in ops and "Reshape" not in ops
+    widths = {
+        i.name: i.type.tensor_type.shape.dim[2].dim_value
+        for i in fused.proto.graph.input
+        if i.name.startswith("fk_")
+    }
+    # 10 inputs + 50 play outputs and 31 ticks × 2 outputs of partial sums, not 2 × 1924
+    assert widths == {"fk_play0": 60, "fk_fir0": 62}
+    p_md = _same_ticks(fused, SeparateChain(ik, fk, pcomp, LO, HI), _turning_circle(240, 85))
+    assert _turned(fk, p_md) == set(fk.meta.architecture["play"])
+
+
+def test_a_front_end_fk_with_a_recurrent_read_out_folds_it_too(
+    shipped: dict[str, LoadedNet],
+) -> None:
+    """FC2 made non-zero: the folded FK keeps its LSTM beside the linear path, and agrees."""
+    ik, fk, pcomp = (shipped[n] for n in ("ik", "fk", "pcomp"))
+    proto = onnx.ModelProto()
+    proto.CopyFrom(fk.proto)
+    fc2 = [n for n in proto.graph.node if n.op_type == "MatMul"][1]  # FC1, FC2, the linear path
+    weight = next(t for t in proto.graph.initializer if t.name == fc2.input[1])
+    rng = np.random.default_rng(0)
+    shape = numpy_helper.to_array(weight).shape
+    weight.CopyFrom(
+        numpy_helper.from_array(rng.normal(0, 0.05, shape).astype(np.float32), weight.name)
+    )
+    read_out = _replaced(fk, proto)
+    folded, shipped_form = lean_net(read_out), lean_net(fk)
+    assert folded is not None and folded.rnn is not None
+    assert shipped_form is not None and shipped_form.rnn is None
+    fused = FusedChain(ik, read_out, pcomp, LO, HI)
+    assert fused.folded == ("ik", "fk", "pcomp")
+    assert Counter(n.op_type for n in fused.proto.graph.node)["LSTM"] == 3
+    path = _turning_circle(200, 70)
+    _same_ticks(fused, SeparateChain(ik, read_out, pcomp, LO, HI), path)
+    shipped_fk = SeparateChain(ik, fk, pcomp, LO, HI)
+    fused.reset()
+    moved = max(np.abs(fused.step(t, t).t_md - shipped_fk.step(t, t).t_md).max() for t in path)
+    assert moved > 0.1  # mm: the LSTM's read-out is in the tip
+
+
+@pytest.mark.parametrize(
+    "front",
+    [
+        {"cell": "gru"},  # play operators and the linear path
+        {"taps": 0},  # play operators alone
+        {"play": (), "cell": "gru"},  # the linear path alone
+    ],
+    ids=["play+fir gru", "play lstm", "fir gru"],
+)
+def test_every_front_end_the_trainer_exports_folds_and_reproduces_its_net(
+    tmp_path: Path, front: dict[str, object]
+) -> None:
+    """Play operators and/or the linear path, LSTM or GRU, a recurrent read-out: folded, the
+    same tips over a random walk of pressures."""
+    spec = dataclasses.replace(DEFAULT["fk"], hidden=6, fc1=5, **front)
+    net = load_net(export_seqnet(tmp_path, spec), "fk")
+    lean = lean_net(net)
+    assert lean is not None and lean.rnn is not None  # random weights: a read-out
+    assert (lean.fir is not None) == bool(spec.taps) and lean.play_r.size == 10 * len(spec.play)
+    alone, plain = lean_stream(net), net_stream(net)
+    assert "net_h0" in alone.state()  # the lean form, not the net's own graph
+    rng = np.random.default_rng(1)
+    kpa = 100 + np.cumsum(rng.normal(0, 8, (200, 10)), axis=0)  # a random walk: it turns
+    for x in kpa.astype(np.float32).reshape(-1, 1, 1, 10):
+        np.testing.assert_allclose(alone.step({"x": x})[0], plain.step({"x": x})[0], atol=1e-3)
+
+
+def test_a_front_end_graph_it_does_not_know_is_spliced_unchanged(
+    shipped: dict[str, LoadedNet],
+) -> None:
+    """A ReLU on the play outputs is not a pattern `lean_net` knows: the FK is used as
+    exported, the other two still folded."""
+    ik, fk, pcomp = (shipped[n] for n in ("ik", "fk", "pcomp"))
+    proto = onnx.ModelProto()
+    proto.CopyFrom(fk.proto)
+    nodes = list(proto.graph.node)
+    play = next(n for n in nodes if n.op_type == "Max")
+    for n in nodes:
+        n.input[:] = ["play_relu" if i == play.output[0] else i for i in n.input]
+    del proto.graph.node[:]
+    for n in nodes:
+        proto.graph.node.append(n)
+        if n is play:
+            proto.graph.node.append(helper.make_node("Relu", [play.output[0]], ["play_relu"]))
+    relu_fk = _replaced(fk, proto)
+    assert lean_net(relu_fk) is None and lean_stream(relu_fk).state().keys() == {"h0", "c0"}
+    fused = FusedChain(ik, relu_fk, pcomp, LO, HI)
+    assert fused.folded == ("ik", "pcomp")
+    path = _turning_circle(100, 60)
+    _same_ticks(fused, SeparateChain(ik, relu_fk, pcomp, LO, HI), path)
+    fused.reset()
+    plain = SeparateChain(ik, fk, pcomp, LO, HI)
+    assert max(np.abs(fused.step(t, t).t_md - plain.step(t, t).t_md).max() for t in path) > 0.1
+
+
+@pytest.mark.parametrize("wrong", ["widest play 2 % wider", "oldest tap dropped"])
+def test_a_lean_form_that_does_not_reproduce_its_net_is_not_used(
+    shipped: dict[str, LoadedNet], monkeypatch: pytest.MonkeyPatch, wrong: str
+) -> None:
+    """A fold a little off (on the check's inputs by 0.03 mm, a play width 2 % out, or 1.5 mm,
+    the oldest tap dropped) is caught before use: that FK is spliced as exported."""
+    ik, fk, pcomp = (shipped[n] for n in ("ik", "fk", "pcomp"))
+    right = lean_net(fk)
+    assert right is not None and right.fir is not None
+    if wrong.startswith("widest"):
+        play_r = right.play_r.copy()
+        play_r[-10:] *= 1.02
+        bad = dataclasses.replace(right, play_r=play_r)
+    else:
+        fir = right.fir.copy()
+        fir[:, -2:] = 0.0  # the weights of the features 31 ticks back
+        bad = dataclasses.replace(right, fir=fir)
+    monkeypatch.setattr(chain, "lean_net", lambda net: bad if net is fk else lean_net(net))
+    assert chain.checked_lean(fk) is None
+    assert FusedChain(ik, fk, pcomp, LO, HI).folded == ("ik", "pcomp")
+
+
+def test_the_shipped_estimator_streams_folded_with_the_same_estimates(
+    shipped: dict[str, LoadedNet],
+) -> None:
+    """The tip estimate runs the estimator folded (its LSTM, read out by zeros, gone): the
+    same estimates over swings wider than every play operator."""
+    net = shipped["estimator"]
+    lean = lean_stream(net)
+    assert lean.state().keys() == {"net_play0", "net_fir0"}  # its LSTM is read out by zeros
+    plain = net_stream(net)
+    t = np.arange(300)[:, None]
+    # Every pressure swings ±2.5 std (wider than every play operator) and back, in turn.
+    swing = 2.5 * np.sin(2 * np.pi * t / 60 + np.arange(10)) * np.minimum(1, t / 100)
+    kpa = net.meta.norm("input_mean") + net.meta.norm("input_std") * swing
+    assert _turned(net, kpa) == set(net.meta.architecture["play"])
+    p = Pipeline(load_models(SHIPPED_MODELS), "ppc", LO, HI)
+    assert p.estimator == "estimator"
+    for x in kpa:
+        feed = {"x": x.astype(np.float32).reshape(1, 1, 10)}
+        (want,) = plain.step(feed)
+        np.testing.assert_allclose(lean.step(feed)[0], want, atol=1e-3)
+        np.testing.assert_allclose(p.estimate(x), want.ravel(), atol=1e-3)
 
 
 def test_ppc_ahead_aims_the_whole_ppc_at_the_target_k_ticks_on(models_dir: Path) -> None:

@@ -4,8 +4,9 @@ Streaming: one step of each net per tick with the recurrent state carried (`Fuse
 ``run()`` of the folded graph; the separate-session chain is timed too, to show what fusion
 buys), alone and with the task-space feedback's work of a tick (`TipFeedback` with its lap
 learner: aim, observe).
-The tip estimate (the estimator net, else the FK, on the measured pressures) is timed on its
-own: the daemon runs it after the valve write, so it is not in the set-point latency.
+The tip estimate (the estimator net, else the FK, on the measured pressures, folded as the
+pipeline runs it: `lean_stream`) is timed on its own: the daemon runs it after the valve
+write, so it is not in the set-point latency.
 Window: what the paper's Raspberry Pi did (§V.B) — every tick the last 100 targets go
 through IK, FK and P-comp from a zero state (the full-sequence graphs ``<name>.seq.onnx``)
 and the last sample is the set-point. All run in the same process, taking turns; the garbage
@@ -21,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from tailctl.ppc import trajectories
-from tailctl.ppc.chain import FusedChain, SeparateChain, net_stream
+from tailctl.ppc.chain import FusedChain, SeparateChain, lean_stream
 from tailctl.ppc.feedback import TipFeedback
 from tailctl.ppc.laps import LapLearner
 from tailctl.ppc.models import LoadedNet, load_net
@@ -88,7 +89,7 @@ def bench(
     clock = time.perf_counter_ns
     estimator = "estimator" if (d / "estimator.json").is_file() else "fk"
     est_net = stream["fk"] if estimator == "fk" else load_net(d, estimator)
-    estimate = net_stream(est_net)
+    estimate = lean_stream(est_net)
     kpa = np.full((1, 1, est_net.meta.channels), 101.3, np.float32)
     feedback = TipFeedback("estimate", laps=LapLearner())  # as the daemon runs it: the loop repeats
     lag = feedback.tuning.lag_ticks

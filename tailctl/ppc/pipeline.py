@@ -18,11 +18,11 @@ trajectory would otherwise steer the first ticks after the gap.
 
 `estimate` runs a separate FK stream on the measured pressures: a live end-point estimate
 (a proprioceptive "virtual mocap"), through the ``estimator`` net when the models folder has
-one, else through the chain's ``fk``. They are two roles: the chain's FK is the one P-comp was
-trained against (its errors are P-comp's input), while the estimator only has to be right
-about the tip, and without a camera it is the floor of the closed loop. With a `TipFeedback`,
-every aim is corrected by the online model of the chain, and `observe` / `mocap` feed it the
-tip (`tailctl.ppc.feedback`).
+one, else through the chain's ``fk``, folded where that reproduces the net (`lean_stream`).
+They are two roles: the chain's FK is the one P-comp was trained against (its errors are
+P-comp's input), while the estimator only has to be right about the tip, and without a camera
+it is the floor of the closed loop. With a `TipFeedback`, every aim is corrected by the online
+model of the chain, and `observe` / `mocap` feed it the tip (`tailctl.ppc.feedback`).
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from tailctl.config import N_CHANNELS, Config
-from tailctl.ppc.chain import Chain, FusedChain, SeparateChain, TickOutput, net_stream
+from tailctl.ppc.chain import Chain, FusedChain, SeparateChain, TickOutput, lean_stream
 from tailctl.ppc.feedback import FeedbackTuning, TipFeedback
 from tailctl.ppc.laps import LapLearner, LapTuning
 from tailctl.ppc.linear import LinearMap, LinearMapError
@@ -141,7 +141,7 @@ class Pipeline:
         #: Why an estimator file that is there did not load (the estimate then uses the FK).
         self.estimator_error = models.errors.get("estimator")
         net = models.nets.get(self.estimator)
-        self._estimator = net_stream(net) if net is not None else None
+        self._estimator = lean_stream(net) if net is not None else None
         self.set_mode(mode)
 
     @property
