@@ -262,7 +262,8 @@ class TipFeedback:
         """
         ty, tz = float(target[0]), float(target[1])
         cy, cz = ty, tz
-        if self.source != "off":
+        on = self.source != "off"
+        if on:
             # theta rows are the regressors (c_y, c_z, 1), its columns the outputs (y, z).
             a00, a10, a01, a11, o0, o1 = self._model[0]
             ry, rz = ty - o0 * _SCALE, tz - o1 * _SCALE
@@ -277,7 +278,7 @@ class TipFeedback:
         self._clipped[row] = False
         if self.laps is not None:
             dy, dz = self.laps.correction(tick, (ty, tz))
-            if (dy or dz) and self.source != "off":
+            if (dy or dz) and on:
                 cy, cz = bounded(ty, tz, cy + dy, cz + dz, self.tuning.max_mm)
         return np.array((cy, cz))
 
