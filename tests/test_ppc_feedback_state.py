@@ -210,6 +210,8 @@ def _corrupt(data: dict, how: str) -> bytes | None:
         del data["saved_at"]
     elif how == "ringing":
         learned["ringing"] = "yes"
+    elif how == "no ringing":
+        del learned["ringing"]
     elif how == "folder":
         return None
     return json.dumps(data).encode()
@@ -228,6 +230,7 @@ def _corrupt(data: dict, how: str) -> bytes | None:
         ("text", "corrupt: learned needs theta[6], cov[9], handover_mm[2]"),
         ("saved_at", "corrupt: saved_at is not a time"),
         ("ringing", "corrupt: learned.ringing is not true or false"),
+        ("no ringing", "corrupt: learned.ringing is not true or false"),
         ("folder", "unreadable: Is a directory"),
     ],
 )
@@ -255,24 +258,18 @@ def test_a_corrupt_or_unreadable_state_is_refused_with_one_warning(
 def test_a_tail_that_rang_is_known_to_ring_after_a_restart(
     cfg: Config, models: Models, tmp_path: Path
 ) -> None:
-    """Whether the loop rang on this tail is kept (it then learns from low-passed pairs from
-    the first tick); a file from before the ringing detector loads as a tail that did not."""
+    """Whether the loop rang on this tail is kept: it then learns from low-passed pairs from
+    the first tick after a restart."""
     path = tmp_path / FILENAME
     memory = _memory(cfg, pipeline_from_config(cfg, models), path)
-    data = _saved_state(memory)
-    assert data["learned"]["ringing"] is False
+    assert _saved_state(memory)["learned"]["ringing"] is False
     fb = memory.feedback
     fb.restore(dataclasses.replace(fb.learned(), ringing=True))
     assert memory.save(now=2_000.0)
-    for ringing in (True, False):
-        if not ringing:  # the same file as an older daemon wrote it
-            old = json.loads(path.read_text())
-            del old["learned"]["ringing"]
-            path.write_text(json.dumps(old))
-        pipeline = pipeline_from_config(cfg, models)
-        assert _memory(cfg, pipeline, path).load() is True
-        assert isinstance(pipeline.feedback, TipFeedback)
-        assert pipeline.feedback.ringing is ringing
+    assert json.loads(path.read_text())["learned"]["ringing"] is True
+    pipeline = pipeline_from_config(cfg, models)
+    assert _memory(cfg, pipeline, path).load() is True
+    assert isinstance(pipeline.feedback, TipFeedback) and pipeline.feedback.ringing
 
 
 def test_the_state_is_written_atomically_and_a_failed_write_keeps_the_old_one(

@@ -357,9 +357,9 @@ class TipFeedback:
         self._update(f0, f1, y, z, leak, noise)
 
     def _learn_smoothed(self, tick: int, f0: float, f1: float, y: float, z: float) -> None:
-        """One step of the two-stage low-pass of the pairs a tick (a missing tick or three
-        hold the last pair, a longer gap restarts it), and once it has settled, learning from
-        its output."""
+        """One step of the two-stage low-pass of the pairs a tick (up to three missing ticks
+        are filled with this pair, a longer gap restarts it), and once it has settled, learning
+        from its output."""
         last = self._smooth_tick
         if tick <= last:
             return  # a second frame of a tick already in the low-pass

@@ -194,7 +194,7 @@ class FeedbackMemory:
         )
         if theta is None or cov is None or handover is None:
             return self._refuse("corrupt", "learned needs theta[6], cov[9], handover_mm[2]")
-        ringing = got.get("ringing", False)  # files from before the ringing detector lack it
+        ringing = got.get("ringing")
         if not isinstance(ringing, bool):
             return self._refuse("corrupt", "learned.ringing is not true or false")
         saved_at = data.get("saved_at")
