@@ -88,6 +88,31 @@ def test_a_lap_learns_its_error_a_few_ticks_on_smoothed() -> None:
     np.testing.assert_allclose(corr[50:55], np.tile([[1.0, 0.0]], (5, 1)))
 
 
+class _SummedAfresh(LapLearner):
+    """Every window summed from the ring: the kept sums are never used."""
+
+    def _keep_sums(self, tick: int, row: int, ey: float, ez: float) -> None:
+        return None
+
+
+def test_the_kept_window_sums_learn_what_summing_each_window_afresh_learns() -> None:
+    """Camera-like frames: some ticks without one, some with a second (another tip), a gap.
+    The corrections match a learner that sums every window from the ring."""
+    rng = np.random.default_rng(3)
+    path = np.tile(_lap(), (5, 1))
+    learners = [LapLearner(LapTuning(gain=0.5)), _SummedAfresh(LapTuning(gain=0.5))]
+    for tick, (y, z) in enumerate(path):
+        frames = 0 if 300 <= tick < 306 or rng.random() < 0.1 else 1 + (rng.random() < 0.1)
+        tips = [(y - rng.normal(3.0, 2.0), z + rng.normal(0.0, 2.0)) for _ in range(frames)]
+        for learner in learners:
+            learner.correction(tick, (float(y), float(z)))
+            for tip in tips:
+                learner.learn(tick, (float(tip[0]), float(tip[1])))
+    kept, afresh = (np.array(learner._corr[:PERIOD]) for learner in learners)
+    assert learners[0].period == PERIOD and np.abs(kept).max() > 1.0
+    np.testing.assert_allclose(kept, afresh, rtol=0, atol=1e-9)
+
+
 def test_at_the_lock_the_lap_before_is_learned_at_once() -> None:
     """The errors of the first lap were kept before the period was known: the second lap is
     corrected from its start, not from the third lap on."""

@@ -260,7 +260,7 @@ class TipFeedback:
         Scalar arithmetic on purpose: on 2-vectors it is several times cheaper than numpy
         calls, and this runs on the tick before the valve write.
         """
-        ty, tz = float(target[0]), float(target[1])
+        ty, tz = target.tolist()
         cy, cz = ty, tz
         on = self.source != "off"
         if on:
@@ -295,7 +295,7 @@ class TipFeedback:
         """The FK estimate for ``tick`` (the current tick); learns from it unless mocap is in
         effect."""
         self._now = tick
-        ey, ez = float(estimate[0]), float(estimate[1])
+        ey, ez = estimate.tolist()
         if not (math.isfinite(ey) and math.isfinite(ez)):
             return
         row = tick % _HISTORY
@@ -351,10 +351,10 @@ class TipFeedback:
         if self._ringing:
             self._learn_smoothed(tick, f0, f1, y, z)
             return
+        ey, ez = self._update(f0, f1, y, z, leak, noise)
         if tick > self._listened:
             self._listened = tick
-            self._listen(f0, f1, y, z)
-        self._update(f0, f1, y, z, leak, noise)
+            self._listen(ey, ez)
 
     def _learn_smoothed(self, tick: int, f0: float, f1: float, y: float, z: float) -> None:
         """One step of the two-stage low-pass of the pairs a tick (up to three missing ticks
@@ -378,11 +378,9 @@ class TipFeedback:
         if self._smooth_n >= self.tuning.smooth_settle:
             self._update(s[4], s[5], s[6], s[7], self.tuning.smooth_leak, self.tuning.noise)
 
-    def _listen(self, f0: float, f1: float, y: float, z: float) -> None:
-        """The ringing detector: the RMS over ≈ 1 s of the innovation, high-passed twice."""
-        t = self._model[0]
-        ey = y - (f0 * t[0] + f1 * t[2] + t[4])
-        ez = z - (f0 * t[1] + f1 * t[3] + t[5])
+    def _listen(self, ey: float, ez: float) -> None:
+        """The ringing detector: the RMS over ≈ 1 s of the innovation (``ey``, ``ez``, in units
+        of `_SCALE`), high-passed twice."""
         r, a = self._ring, self.tuning.ring_smooth
         r[0] += a * (ey - r[0])
         r[1] += a * (ez - r[1])
@@ -396,9 +394,11 @@ class TipFeedback:
         if r[3] >= self.tuning.ring_ticks:
             self._ringing = True
 
-    def _update(self, f0: float, f1: float, y: float, z: float, leak: float, noise: float) -> None:
+    def _update(
+        self, f0: float, f1: float, y: float, z: float, leak: float, noise: float
+    ) -> tuple[float, float]:
         """One Kalman step of theta on the regressor (f0, f1, 1) and the tip (y, z), in units
-        of `_SCALE`."""
+        of `_SCALE`; returns the innovation (the tip less the model's prediction before it)."""
         t, c = self._model
         k0 = c[0] * f0 + c[1] * f1 + c[2]  # cov · phi
         k1 = c[3] * f0 + c[4] * f1 + c[5]
@@ -438,18 +438,12 @@ class TipFeedback:
             b1 += (a01 - edge) * f0
             a01 = edge
         q = self.tuning.process
-        cov = [
-            c[0] - g0 * k0 + q,
-            c[1] - g0 * k1,
-            c[2] - g0 * k2,
-            c[3] - g1 * k0,
-            c[4] - g1 * k1 + q,
-            c[5] - g1 * k2,
-            c[6] - g2 * k0,
-            c[7] - g2 * k1,
-            c[8] - g2 * k2 + q,
-        ]
+        # Symmetric by construction: the upper triangle, mirrored.
+        c00, c11, c22 = c[0] - g0 * k0 + q, c[4] - g1 * k1 + q, c[8] - g2 * k2 + q
+        c01, c02, c12 = c[1] - g0 * k1, c[2] - g0 * k2, c[5] - g1 * k2
+        cov = [c00, c01, c02, c01, c11, c12, c02, c12, c22]
         self._model = ([a00, a01, a10, a11, b0, b1], cov)
+        return ey, ez
 
     def figures(self) -> dict[str, object]:
         """For `tailctl status`: the model and the mocap counts."""

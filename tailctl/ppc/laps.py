@@ -47,15 +47,22 @@ class LapLearner:
         self.tuning = tuning or LapTuning()
         t = self.tuning
         n = self._size = t.max_period_ticks + t.match_ticks + t.smooth_ticks + 8
-        # Rings by tick. What the search reads at once is numpy; what every tick reads and
-        # writes element by element is plain lists (an element of a numpy array costs several
-        # times more to touch).
-        self._targets = np.zeros((n, 2))
-        self._target_tick = np.full(n, -1, dtype=np.int64)
+        # Rings by tick. What every tick reads and writes element by element is plain lists
+        # (an element of a numpy array costs several times more to touch); the search reads
+        # the targets at once, from a numpy copy kept up to date only while it searches.
         self._aimed: list[tuple[float, float]] = [(0.0, 0.0)] * n
         self._aimed_tick = [-1] * n
-        self._errors: list[tuple[float, float]] = [(0.0, 0.0)] * n
+        self._targets = np.zeros((n, 2))
+        self._target_tick = np.full(n, -1, dtype=np.int64)
+        self._copied = True  # the numpy copy holds every target aimed
+        self._error_y = [0.0] * n  # by axis, so a window's sum is one sum() of a slice
+        self._error_z = [0.0] * n
         self._error_tick = [-1] * n
+        # The newest run of consecutive ticks that all have an error, and the sums of the
+        # errors of its last window (`_learn_one`): one tick in, one out, not a window's worth
+        # of ring reads a tick.
+        self._run = (0, -1)
+        self._sums = (0.0, 0.0)
         self._clipped = [False] * n
         self._corr: list[tuple[float, float]] = [(0.0, 0.0)] * t.max_period_ticks
         self.period = 0  # ticks; 0 = not locked
@@ -70,6 +77,7 @@ class LapLearner:
         self._target_tick.fill(-1)
         self._aimed_tick = [-1] * self._size
         self._error_tick = [-1] * self._size
+        self._run, self._sums = (0, -1), (0.0, 0.0)
         self._newest, self._searched = -1, -(1 << 62)
         self._unlock()
 
@@ -85,14 +93,16 @@ class LapLearner:
         """Record the target aimed at for ``tick`` and return the correction for that aim
         (the period is searched for in `learn`)."""
         row = tick % self._size
-        targets = self._targets
-        targets[row, 0] = target[0]  # two scalars: a row from a tuple costs 3× as much
-        targets[row, 1] = target[1]
-        self._target_tick[row] = tick
+        if not self.period:
+            targets = self._targets
+            targets[row, 0] = target[0]  # two scalars: a row from a tuple costs 3× as much
+            targets[row, 1] = target[1]
+            self._target_tick[row] = tick
         self._aimed[row] = target
         self._aimed_tick[row] = tick
         self._clipped[row] = False
-        self._newest = max(self._newest, tick)
+        if tick > self._newest:
+            self._newest = tick
         if self.period:
             self._check(tick, target)
         if not self.period:
@@ -118,6 +128,10 @@ class LapLearner:
         lags at which the newest target recurs after the path went `min_travel_mm` away from
         it (a hold is not a lap), then those over which the whole stretch does."""
         t = self.tuning
+        if not self._copied:  # what was aimed while locked
+            self._targets[:] = self._aimed
+            self._target_tick[:] = self._aimed_tick
+            self._copied = True
         back = tick - np.arange(t.max_period_ticks + 1)
         rows = back % self._size
         known = self._target_tick[rows] == back
@@ -139,6 +153,7 @@ class LapLearner:
         )
         if same.any():
             self.period = int(lags[near][same][0])  # the shortest
+            self._copied = False
             self.locks += 1
             self._learned = tick - self.period - t.smooth_ticks  # learn the lap just run
 
@@ -157,7 +172,9 @@ class LapLearner:
         if self._aimed_tick[row] != tick:
             return
         target = self._aimed[row]
-        self._errors[row] = (target[0] - tip[0], target[1] - tip[1])
+        ey, ez = target[0] - tip[0], target[1] - tip[1]
+        self._keep_sums(tick, row, ey, ez)
+        self._error_y[row], self._error_z[row] = ey, ez
         self._error_tick[row] = tick
         if not self.period and self._newest - self._searched >= self.tuning.search_every:
             # Here, after the valve write, not on the aim's path: a search reads a period of
@@ -173,22 +190,45 @@ class LapLearner:
             else:
                 self._learn_range(first, newest)
 
+    def _keep_sums(self, tick: int, row: int, ey: float, ez: float) -> None:
+        """The run and its last window's sums, for the error (ey, ez) of ``tick`` about to be
+        kept in ``row``."""
+        first, last = self._run
+        n = self.tuning.smooth_ticks // 2 * 2 + 1
+        sy, sz = self._sums
+        if tick == last + 1:
+            out = tick - n
+            if out >= first:
+                r = out % self._size
+                sy, sz = sy - self._error_y[r], sz - self._error_z[r]
+            self._run, self._sums = (first, tick), (sy + ey, sz + ez)
+        elif tick > last:
+            self._run, self._sums = (tick, tick), (ey, ez)
+        elif first <= tick and last - n < tick:  # a second frame of a tick in the window
+            self._sums = (sy + ey - self._error_y[row], sz + ez - self._error_z[row])
+
     def _learn_one(self, centre: int) -> None:
-        """`_learn_range` for one tick, element by element."""
+        """`_learn_range` for one tick, without numpy (a numpy call costs more here): the
+        newest window of a run of consecutive errors from the kept sums."""
         t = self.tuning
         half = t.smooth_ticks // 2
         size = self._size
         if self._clipped[centre % size]:
             return
-        n, sy, sz = 0, 0.0, 0.0
-        error_tick, errors = self._error_tick, self._errors
-        for k in range(centre - half, centre + half + 1):
-            r = k % size
-            if error_tick[r] == k:
-                ey, ez = errors[r]
-                n, sy, sz = n + 1, sy + ey, sz + ez
-        if n <= half:
-            return
+        lo, hi = centre - half, centre + half
+        first, last = self._run
+        if first <= lo and hi == last:
+            n = 2 * half + 1
+            sy, sz = self._sums
+        else:
+            n, sy, sz = 0, 0.0, 0.0
+            error_tick, error_y, error_z = self._error_tick, self._error_y, self._error_z
+            for k in range(lo, hi + 1):
+                r = k % size
+                if error_tick[r] == k:
+                    n, sy, sz = n + 1, sy + error_y[r], sz + error_z[r]
+            if n <= half:
+                return
         phase = (centre + t.shift_ticks) % self.period
         oy, oz = self._corr[phase]
         cy, cz = oy + t.gain * sy / n, oz + t.gain * sz / n
@@ -208,7 +248,8 @@ class LapLearner:
         error_tick, clipped = np.array(self._error_tick), np.array(self._clipped)
         have = (error_tick[rows] == window) & ~clipped[centres % self._size][:, None]
         count = have.sum(axis=1)
-        total = (np.array(self._errors)[rows] * have[..., None]).sum(axis=1)
+        errors = np.column_stack((self._error_y, self._error_z))
+        total = (errors[rows] * have[..., None]).sum(axis=1)
         use = count > half  # too few frames around a tick (a camera drop-out): not learned
         if not use.any():
             return
