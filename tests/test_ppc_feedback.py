@@ -29,6 +29,12 @@ class AffinePlant:
         return self.gain @ aim + self.offset
 
 
+def _whole_aim(fb: TipFeedback, tick: int, target: np.ndarray) -> np.ndarray:
+    """The aim at ``tick``: the IK's part and what goes on past it in pressure space
+    (`TipFeedback.beyond`, which the pipeline sends along the IK's trend)."""
+    return fb.aim(tick, target) + np.array(fb.beyond)
+
+
 def _track(
     fb: TipFeedback, plant: AffinePlant, path: np.ndarray, loops: int, mocap: bool = False
 ) -> np.ndarray:
@@ -38,7 +44,7 @@ def _track(
     aims: dict[int, np.ndarray] = {}
     errors = []
     for tick in range(len(targets) - LAG):
-        aims[tick + LAG] = fb.aim(tick + LAG, targets[tick + LAG])
+        aims[tick + LAG] = _whole_aim(fb, tick + LAG, targets[tick + LAG])
         if tick in aims:
             y = plant.tip(aims[tick])
             fb.observe(tick, y)
@@ -100,7 +106,7 @@ def _ringing_error(tuning: FeedbackTuning) -> tuple[float, bool]:
     aims: dict[int, np.ndarray] = {}
     errors = []
     for tick in range(len(targets) - LAG):
-        aims[tick + LAG] = fb.aim(tick + LAG, targets[tick + LAG])
+        aims[tick + LAG] = _whole_aim(fb, tick + LAG, targets[tick + LAG])
         if tick - plant.extra in aims:
             y = plant.tip(aims[tick - plant.extra])
             fb.observe(tick, y)
@@ -138,6 +144,81 @@ def test_the_correction_is_bounded() -> None:
             fb.observe(tick, hopeless.tip(t))
 
 
+#: A tail of another mechanism on the twin's models: short of its aims, and a sag (continuum
+#: tail 3 on the shipped models went 0.44 of the aim, 18 mm low, open loop).
+FAR_SHORT = AffinePlant(np.eye(2) * 0.55, np.array([0.0, -3.0]))
+
+
+def _reach_run(tuning: FeedbackTuning) -> tuple[np.ndarray, TipFeedback, list[int]]:
+    """Five circles at 75 mm/s with a camera on `FAR_SHORT`: the tip error per tick, the
+    feedback, and the ticks whose aim had a part beyond the IK's bound."""
+    fb = TipFeedback("auto", tuning)
+    targets = np.concatenate([circle(speed_mm_s=75.0)] * 5)
+    aims: dict[int, np.ndarray] = {}
+    errors, beyond = [], []
+    for tick in range(len(targets) - LAG):
+        target = targets[tick + LAG]
+        ik_part = fb.aim(tick + LAG, target)
+        assert np.linalg.norm(ik_part - target) <= tuning.max_mm + 1e-9
+        aims[tick + LAG] = ik_part + np.array(fb.beyond)
+        assert np.linalg.norm(aims[tick + LAG] - target) <= tuning.reach_mm + 1e-9
+        if fb.beyond != (0.0, 0.0):
+            beyond.append(tick + LAG)
+        if tick in aims:
+            y = FAR_SHORT.tip(aims[tick])
+            fb.observe(tick, y)
+            fb.mocap(tick, y, now=tick)
+            errors.append(np.linalg.norm(y - targets[tick]))
+    return np.array(errors), fb, beyond
+
+
+def test_a_tail_far_short_of_its_aims_gets_reach_and_reaches() -> None:
+    """Its model's aims stay beyond the IK's bound: after ``reach_ticks`` of them in a row
+    the part past the bound goes on (`beyond`), and the tail gets where the bound kept it
+    from."""
+    tuning = FeedbackTuning(lag_ticks=LAG)
+    errors, fb, beyond = _reach_run(tuning)
+    capped, capped_fb, none = _reach_run(dataclasses.replace(tuning, reach_mm=tuning.max_mm))
+    lap = len(circle(speed_mm_s=75.0))
+    assert fb.reach and fb.figures()["reach"] is True
+    assert not capped_fb.reach and none == []
+    assert beyond[0] >= tuning.reach_ticks  # nothing went on before the tail showed it needs it
+    assert capped[-lap:].mean() > 5.0  # held to the bound, it stays millimetres short
+    assert errors[-lap:].mean() < 0.1 * capped[-lap:].mean()
+
+
+def test_aims_a_few_mm_past_the_bound_do_not_get_reach() -> None:
+    """A chain of 0.6 the gain (a stiffer twin at speed) on a 60 mm circle: its aims stay
+    5 mm past the bound for good, which the bound costs little and reach would not repay."""
+    fb = TipFeedback("auto", FeedbackTuning(lag_ticks=LAG))
+    _track(fb, AffinePlant(np.eye(2) * 0.6, np.zeros(2)), circle(speed_mm_s=75.0), 3, mocap=True)
+    assert fb._beyond_ticks > 2 * fb.tuning.reach_ticks  # beyond, on and on …
+    assert not fb.reach and fb.beyond == (0.0, 0.0)  # … by too little
+
+
+def test_a_start_from_rest_does_not_get_reach() -> None:
+    """From rest to a target 60 mm off, then circles: the first second's aims go past the
+    bound while the tip travels (the model takes the distance still to go for an offset), but
+    not for ``reach_ticks`` in a row."""
+    tuning = FeedbackTuning(lag_ticks=LAG)
+    fb = TipFeedback("auto", tuning)
+    hold = np.repeat(circle(speed_mm_s=75.0)[:1], 100, axis=0)
+    targets = np.concatenate([hold, *[circle(speed_mm_s=75.0)] * 2])
+    tip, most = np.zeros(2), 0
+    aims: dict[int, np.ndarray] = {}
+    for tick in range(len(targets) - LAG):
+        aims[tick + LAG] = _whole_aim(fb, tick + LAG, targets[tick + LAG])
+        most = max(most, fb._beyond_ticks)
+        if tick in aims:
+            # At most 100 mm/s towards where the chain puts this aim.
+            step = SHRUNK_TURNED.tip(aims[tick]) - tip
+            tip = tip + step * min(1.0, 2.0 / max(np.linalg.norm(step), 1e-9))
+            fb.observe(tick, tip)
+            fb.mocap(tick, tip, now=tick)
+    assert most > 0  # the start did push past the bound …
+    assert not fb.reach and most < tuning.reach_ticks  # … for a while, not for good
+
+
 def test_aims_that_hit_a_pressure_limit_teach_nothing() -> None:
     fb = TipFeedback("estimate", FeedbackTuning(lag_ticks=LAG))
     for tick in range(200):
@@ -160,7 +241,7 @@ def _stuck_z(tuning: FeedbackTuning) -> tuple[float, float]:
     aims: dict[int, np.ndarray] = {}
     errors, gain_z = [], []
     for tick in range(period * sweeps):
-        aims[tick + LAG] = fb.aim(tick + LAG, targets[tick + LAG])
+        aims[tick + LAG] = _whole_aim(fb, tick + LAG, targets[tick + LAG])
         if tick in aims:
             y = np.array([0.8 * aims[tick][0], 0.0])
             fb.observe(tick, y)
@@ -191,7 +272,7 @@ def test_a_hold_keeps_the_gains_in_range_and_the_held_tip_predicted() -> None:
     fb = TipFeedback("auto", tuning)
     gains = []
     for tick in range(600):
-        aim = fb.aim(tick + LAG, target)
+        aim = _whole_aim(fb, tick + LAG, target)
         if tick >= LAG:
             fb.mocap(tick, tip, now=tick)
         gains.append(np.diag(np.array(fb.figures()["gain"])))
@@ -199,7 +280,8 @@ def test_a_hold_keeps_the_gains_in_range_and_the_held_tip_predicted() -> None:
     predicted = np.array(f["gain"]) @ aim + np.array(f["offset_mm"])
     assert np.min(gains) == pytest.approx(tuning.gain_range[0])  # the bound was needed
     assert np.allclose(predicted, tip, atol=0.5)
-    assert np.linalg.norm(aim - target) <= tuning.max_mm + 1e-9
+    assert fb.reach  # held 30 mm short: the aims want far more than the IK's bound
+    assert np.linalg.norm(aim - target) <= tuning.reach_mm + 1e-9
 
 
 def _steady_error(setting: str, tuning: FeedbackTuning) -> float:
@@ -273,7 +355,7 @@ def test_hand_over_keeps_what_mocap_taught() -> None:
     errors = []
     half = len(targets) // 2
     for tick in range(len(targets) - LAG):
-        aims[tick + LAG] = fb.aim(tick + LAG, targets[tick + LAG])
+        aims[tick + LAG] = _whole_aim(fb, tick + LAG, targets[tick + LAG])
         if tick in aims:
             y = plant.tip(aims[tick])
             estimate = aims[tick]  # what the FK net believes: the aim, reached exactly

@@ -85,9 +85,10 @@ def test_a_state_saved_by_one_daemon_warms_the_next_start_on_the_twin(
     identity (its set-points differ from a cold start's), and tracks its first circle as the
     first daemon tracked its circle after the square (the issue's margin, 0.2 points).
 
-    Measured: cold 0.95 %, after the square 1.25 %, restarted 1.19 %. With the chain shipped
-    before, 1.54 / 1.41 / 1.32: a P-comp fitted through the FK left that model less to learn,
-    and what it learns from a square does not help a circle."""
+    Measured: cold 1.06 %, after the square 1.22 %, restarted 1.29 %: the restarted daemon,
+    not the first, found that this tail needs reach (1.15 % with reach turned off).
+    With the chain shipped before, 1.54 / 1.41 / 1.32: a P-comp fitted through the FK left
+    that model less to learn, and what it learns from a square does not help a circle."""
     path = tmp_path / FILENAME
     first = pipeline_from_config(cfg, models)
     memory = _memory(cfg, first, path)
@@ -212,6 +213,8 @@ def _corrupt(data: dict, how: str) -> bytes | None:
         learned["ringing"] = "yes"
     elif how == "no ringing":
         del learned["ringing"]
+    elif how == "no reach":
+        del learned["reach"]
     elif how == "folder":
         return None
     return json.dumps(data).encode()
@@ -231,6 +234,7 @@ def _corrupt(data: dict, how: str) -> bytes | None:
         ("saved_at", "corrupt: saved_at is not a time"),
         ("ringing", "corrupt: learned.ringing is not true or false"),
         ("no ringing", "corrupt: learned.ringing is not true or false"),
+        ("no reach", "corrupt: learned.reach is not true or false"),
         ("folder", "unreadable: Is a directory"),
     ],
 )
@@ -255,21 +259,24 @@ def test_a_corrupt_or_unreadable_state_is_refused_with_one_warning(
     assert fb.learned() == TipFeedback("auto", fb.tuning).learned()  # the identity, untouched
 
 
-def test_a_tail_that_rang_is_known_to_ring_after_a_restart(
-    cfg: Config, models: Models, tmp_path: Path
+@pytest.mark.parametrize("flag", ["ringing", "reach"])
+def test_what_a_tail_showed_it_needs_is_kept_across_a_restart(
+    cfg: Config, models: Models, tmp_path: Path, flag: str
 ) -> None:
-    """Whether the loop rang on this tail is kept: it then learns from low-passed pairs from
-    the first tick after a restart."""
+    """Whether the loop rang on this tail (it then learns from low-passed pairs) and whether
+    it needs reach (aims past ``max_mm`` go on in pressure space) are kept: both hold from the
+    first tick after a restart."""
     path = tmp_path / FILENAME
     memory = _memory(cfg, pipeline_from_config(cfg, models), path)
-    assert _saved_state(memory)["learned"]["ringing"] is False
+    assert _saved_state(memory)["learned"][flag] is False
     fb = memory.feedback
-    fb.restore(dataclasses.replace(fb.learned(), ringing=True))
+    fb.restore(dataclasses.replace(fb.learned(), **{flag: True}))
     assert memory.save(now=2_000.0)
-    assert json.loads(path.read_text())["learned"]["ringing"] is True
+    assert json.loads(path.read_text())["learned"][flag] is True
     pipeline = pipeline_from_config(cfg, models)
     assert _memory(cfg, pipeline, path).load() is True
-    assert isinstance(pipeline.feedback, TipFeedback) and pipeline.feedback.ringing
+    assert isinstance(pipeline.feedback, TipFeedback)
+    assert getattr(pipeline.feedback, flag) is True
 
 
 def test_the_state_is_written_atomically_and_a_failed_write_keeps_the_old_one(

@@ -17,9 +17,11 @@ from tailctl.learn.nets import DEFAULT
 from tailctl.learn.ridge import fit_ridge
 from tailctl.ppc import chain
 from tailctl.ppc.chain import FusedChain, SeparateChain, lean_stream, net_stream
+from tailctl.ppc.feedback import FeedbackTuning, Learned, TipFeedback
 from tailctl.ppc.lean import lean_net
 from tailctl.ppc.models import SHIPPED_MODELS, LoadedNet, load_net, open_session
 from tailctl.ppc.pipeline import Pipeline, PipelineError, load_models
+from tailctl.ppc.reach import kpa_per_mm
 from tailctl.ppc.stream import StreamingSession
 
 LO, HI = 40.0, 210.0
@@ -482,6 +484,28 @@ def test_ppc_ahead_aims_the_whole_ppc_at_the_target_k_ticks_on(models_dir: Path)
         want = plain.step(i, traj[i + 6], traj[i + 6])
         np.testing.assert_allclose(got.p_cp, want.p_cp, atol=1e-5)
         np.testing.assert_allclose(got.t_md, want.t_md, atol=1e-5)
+
+
+def test_an_aim_past_the_iks_bound_goes_on_along_the_iks_trend() -> None:
+    """A tail that needs reach, on a chain of half the gain: the set-points are those of the
+    IK's part of each aim plus the rest along the IK's trend, clipped to the limits."""
+    models = load_models(SHIPPED_MODELS)
+    learned = Learned((0.5, 0.0, 0.0, 0.5, 0.0, -0.1), tuple(np.eye(3).ravel() * 1e-4), (0.0, 0.0))
+    aimer, shadow = (TipFeedback("estimate", FeedbackTuning(lag_ticks=6)) for _ in range(2))
+    for fb in (aimer, shadow):
+        fb.restore(dataclasses.replace(learned, reach=True))
+    reaching = Pipeline(models, "ppc-ahead", LO, HI, ahead_ticks=6, feedback=aimer)
+    plain = Pipeline(models, "ppc-ahead", LO, HI, ahead_ticks=6)
+    trend = kpa_per_mm(models.nets["ik"])
+    traj = _circle(80)
+    for i in range(74):
+        ik_part = shadow.aim(i + 6, traj[i + 6])
+        beyond, shift = np.array(shadow.beyond), ik_part - traj[i + 6]
+        assert np.linalg.norm(beyond) > 20.0  # 60 mm circles at half the gain
+        got = reaching.step(i, traj[i], traj[i + 6])
+        ik_only = plain.step(i, traj[i] + shift, traj[i + 6] + shift)
+        np.testing.assert_allclose(got.p_cp, np.clip(ik_only.p_cp + beyond @ trend, LO, HI))
+        np.testing.assert_allclose(got.p_md, ik_only.p_md)
 
 
 def test_pipeline_from_config_uses_the_configured_folder_mode_and_limits(

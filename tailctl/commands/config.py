@@ -161,6 +161,10 @@ MEANINGS: dict[str, str] = {
     "PPCConfig.feedback_max_mm": (
         "farthest the feedback and learning per lap may move an aim from its target"
     ),
+    "PPCConfig.feedback_reach_mm": (
+        "farthest an aim may go once the tail needs more than `feedback_max_mm` (the rest "
+        "goes on as pressures along the IK's trend); at most `feedback_max_mm`: never"
+    ),
     "PPCConfig.lap_learning": "on a path that repeats, learn a correction per phase of the lap",
     "PPCConfig.feedback_state": (
         "file the feedback's model of the tail is kept in across starts: `auto` = "

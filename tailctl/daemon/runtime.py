@@ -262,6 +262,9 @@ class Runtime:
             error = getattr(pipeline, "estimator_error", None)
             if error:
                 out["estimator_error"] = error
+            error = getattr(pipeline, "reach_error", None)
+            if error:
+                out["reach_error"] = error  # aims stay within the IK's bound
         model = getattr(pipeline, "feedback", None)
         if model is not None:
             out.update(model.figures())

@@ -33,10 +33,20 @@ no longer carry the mode (`FeedbackTuning.ring_mm`).
 On a path that repeats, `tailctl.ppc.laps` adds what the affine model cannot represent: a
 correction per phase of the lap, learned from the earlier laps' error (``laps``).
 
-Scalar arithmetic, a few 3-vector products a tick; the daemon's limits still clamp every
-set-point, and the correction itself is bounded (`FeedbackTuning.max_mm`).
+A chain whose gain is well below one (another mechanism on the twin's models: 0.44–0.6) needs
+aims twice the target and more, far outside what the IK was trained on, where its pressures
+stop following its trend. Once the model's own aim has been further than ``max_mm`` from its
+target for 2 s in a row, by 12 mm on average (a twin tail near its airflow limit strays a few
+mm beyond at speed), the tail needs reach: from then on an aim may go ``reach_mm`` from
+its target, the IK is given the part within ``max_mm``, and the rest (`beyond`) goes on in
+pressure space along the IK's linear trend (`tailctl.ppc.reach`, applied by the pipeline).
+A twin tail's model stays within the bound, bar a start's transient of about a second.
 
-What is learned of the tail (`Learned`: the model, its covariance, the hand-over offset) is
+Scalar arithmetic, a few 3-vector products a tick; the daemon's limits still clamp every
+set-point, and the correction itself is bounded (`FeedbackTuning.max_mm`, ``reach_mm``).
+
+What is learned of the tail (`Learned`: the model, its covariance, the hand-over offset, the
+two flags) is
 kept across starts by `tailctl.ppc.feedback_state`; what is learned of a path (the lap
 corrections, the aims in flight) is not.
 """
@@ -100,6 +110,18 @@ class FeedbackTuning:
     smooth: float = 0.118
     smooth_settle: int = 30  # ticks of consecutive pairs before a smoothed pair is used
     smooth_leak: float = 7e-4  # the pull towards the identity per smoothed pair (one a tick)
+    #: Reach (the module's docstring): the largest correction once the model's own aim has
+    #: been beyond ``max_mm`` for ``reach_ticks`` in a row, lately by ``reach_excess_mm`` on
+    #: average (``reach_mm`` ≤ ``max_mm``: never). A twin tail's start goes 40 mm beyond for
+    #: under 50 ticks; a stiffer twin near its airflow limit 4–11 mm for longer; the
+    #: continuum's gain shortfall 11–86 mm for 100–1000 ticks (docs/results.md).
+    reach_mm: float = PPCConfig.feedback_reach_mm
+    reach_ticks: int = 100
+    reach_excess_mm: float = 12.0
+    #: A target faster than this says nothing of the chain's reach (faster than the twin's
+    #: airflow lets its tip go, ≈ 98 mm/s at peak: its aims run away at any bound), and
+    #: restarts the run.
+    reach_speed_mm_s: float = 90.0
 
 
 @dataclass(frozen=True)
@@ -107,18 +129,20 @@ class Learned:
     """What the feedback knows of the tail rather than of a path: the identified chain
     (theta, row-major 3 × 2 with rows c_y, c_z, 1, in units of `_SCALE`), how sure it is of it
     (the Kalman covariance, row-major 3 × 3: a restored model moves as slowly as the one that
-    was running), mocap − estimate (the estimator's error on this tail, for the hand-over) and
-    whether the loop has rung on it (it learns from low-passed pairs).
+    was running), mocap − estimate (the estimator's error on this tail, for the hand-over),
+    whether the loop has rung on it (it learns from low-passed pairs) and whether it needs
+    reach (aims past ``max_mm`` go on in pressure space).
     """
 
     theta: tuple[float, ...]
     cov: tuple[float, ...]
     handover_mm: tuple[float, float]
     ringing: bool = False
+    reach: bool = False
 
 
-#: A `Learned` as the tick reads it: the model pair, the hand-over offset, ringing.
-_Restored = tuple[tuple[list[float], list[float]], tuple[float, float], bool]
+#: A `Learned` as the tick reads it: the model pair, the hand-over offset, ringing, reach.
+_Restored = tuple[tuple[list[float], list[float]], tuple[float, float], bool, bool]
 
 
 def implausible(learned: Learned, tuning: FeedbackTuning) -> str | None:
@@ -136,6 +160,8 @@ def implausible(learned: Learned, tuning: FeedbackTuning) -> str | None:
         return f"gains {t[0]:.3g}, {t[3]:.3g} outside {lo:g}–{hi:g}"
     if abs(t[1]) > cross or abs(t[2]) > cross:
         return f"cross gains {t[1]:.3g}, {t[2]:.3g} beyond ±{tuning.max_cross:g}"
+    if learned.reach and tuning.reach_mm <= tuning.max_mm:
+        return f"reach, with reach_mm {tuning.reach_mm:g} not beyond max_mm {tuning.max_mm:g}"
     offsets = (t[4] * _SCALE, t[5] * _SCALE, *handover)
     if max(abs(v) for v in offsets) > tuning.workspace_mm:
         return f"an offset beyond the workspace's {tuning.workspace_mm:g} mm"
@@ -173,6 +199,7 @@ class TipFeedback:
         #: Learning per lap on a repeating path (`tailctl.ppc.laps`), on top of the model.
         self.laps = laps
         self._jump_ticks = max(1, round(JUMP_WINDOW_S / period_s))
+        self._period_s = period_s
         self.mocap_accepted = 0
         self.mocap_dropped: dict[str, int] = {"non-finite": 0, "workspace": 0, "jump": 0}
         # Plain floats, not numpy: a handful of 3-vector products a tick cost several times
@@ -204,6 +231,13 @@ class TipFeedback:
         self._smooth = [0.0] * 8
         self._smooth_tick = -2
         self._smooth_n = 0
+        # Reach: whether the tail needs it, the ticks in a row the model's aim was beyond
+        # max_mm, the last target with its tick, and the part of the last aim that goes on in
+        # pressure space.
+        self._reach = False
+        self._last_target = (0.0, 0.0, -2)
+        self._beyond_ticks, self._beyond_mm = 0, 0.0  # the run beyond: ticks, recent excess
+        self.beyond: tuple[float, float] = (0.0, 0.0)
         # A `Learned` to take up at the next reset, as the lists and tuple the tick reads.
         self._restore: _Restored | None = None
 
@@ -225,7 +259,7 @@ class TipFeedback:
         """What is learned of the tail now. Safe from another thread: the tick replaces the
         model pair and the offset tuple on every update, never changes one in place."""
         theta, cov = self._model
-        return Learned(tuple(theta), tuple(cov), self._offset, self._ringing)
+        return Learned(tuple(theta), tuple(cov), self._offset, self._ringing, self._reach)
 
     def restore(self, learned: Learned) -> None:
         """Go on from ``learned`` (checked by `implausible`) instead of the identity; only
@@ -233,6 +267,7 @@ class TipFeedback:
         self._model = (list(learned.theta), list(learned.cov))
         self._offset = learned.handover_mm
         self._ringing = learned.ringing
+        self._reach = learned.reach
 
     def restore_at_reset(self, learned: Learned) -> None:
         """`restore` at the next `reset` (the daemon resets on resume), from another thread:
@@ -241,6 +276,7 @@ class TipFeedback:
             (list(learned.theta), list(learned.cov)),
             learned.handover_mm,
             learned.ringing,
+            learned.reach,
         )
 
     def reset(self) -> None:
@@ -248,14 +284,18 @@ class TipFeedback:
         (or what `restore_at_reset` handed over replaces it), what was learned of the path (the
         lap corrections) does not."""
         if self._restore is not None:
-            (self._model, self._offset, self._ringing), self._restore = self._restore, None
+            restored, self._restore = self._restore, None
+            self._model, self._offset, self._ringing, self._reach = restored
+        self._beyond_ticks, self._beyond_mm = 0, 0.0
+        self.beyond = (0.0, 0.0)
         self._aimed = [-1] * _HISTORY
         self._est_tick = [-1] * _HISTORY
         if self.laps is not None:
             self.laps.reset()
 
     def aim(self, tick: int, target: np.ndarray) -> np.ndarray:
-        """The corrected target for the aim at ``tick`` (the tick the tip should be there).
+        """The corrected target for the aim at ``tick`` (the tick the tip should be there), for
+        the IK; what goes on in pressure space is left in `beyond`.
 
         Scalar arithmetic on purpose: on 2-vectors it is several times cheaper than numpy
         calls, and this runs on the tick before the valve write.
@@ -263,6 +303,8 @@ class TipFeedback:
         ty, tz = target.tolist()
         cy, cz = ty, tz
         on = self.source != "off"
+        tuning = self.tuning
+        bound = tuning.reach_mm if self._reach else tuning.max_mm
         if on:
             # theta rows are the regressors (c_y, c_z, 1), its columns the outputs (y, z).
             a00, a10, a01, a11, o0, o1 = self._model[0]
@@ -270,7 +312,11 @@ class TipFeedback:
             det = a00 * a11 - a01 * a10
             if det > 0.1:  # an inversion that would amplify tenfold is not trusted
                 cy, cz = (a11 * ry - a01 * rz) / det, (a00 * rz - a10 * ry) / det
-            cy, cz = bounded(ty, tz, cy, cz, self.tuning.max_mm)
+            if not self._reach:
+                size = math.hypot(cy - ty, cz - tz)
+                if size > tuning.max_mm or self._beyond_ticks:
+                    self._watch_reach(tick, ty, tz, size)
+            cy, cz = bounded(ty, tz, cy, cz, bound)
         row = tick % _HISTORY
         # The model's regressor is its own aim: the lap correction is what it cannot represent.
         self._aims[row] = (cy / _SCALE, cz / _SCALE)
@@ -279,8 +325,37 @@ class TipFeedback:
         if self.laps is not None:
             dy, dz = self.laps.correction(tick, (ty, tz))
             if (dy or dz) and on:
-                cy, cz = bounded(ty, tz, cy + dy, cz + dz, self.tuning.max_mm)
+                cy, cz = bounded(ty, tz, cy + dy, cz + dz, bound)
+        if self._reach:
+            iy, iz = bounded(ty, tz, cy, cz, tuning.max_mm)
+            self.beyond = (cy - iy, cz - iz)
+            cy, cz = iy, iz
         return np.array((cy, cz))
+
+    def _watch_reach(self, tick: int, ty: float, tz: float, size: float) -> None:
+        """Follow the run of ticks in a row whose model's own aim is ``size`` > ``max_mm``
+        from its target (ty, tz): long enough and far enough beyond, at a speed the tail can
+        go, and the tail needs reach."""
+        tuning = self.tuning
+        ly, lz, last = self._last_target
+        self._last_target = (ty, tz, tick)
+        speed = math.hypot(ty - ly, tz - lz) / self._period_s if tick == last + 1 else 0.0
+        if size <= tuning.max_mm or speed > tuning.reach_speed_mm_s:
+            self._beyond_ticks, self._beyond_mm = 0, 0.0
+            return
+        if tuning.reach_mm <= tuning.max_mm:
+            return
+        # How far beyond, over the last ≈ 0.5 s: a start's travel merges into the run after it.
+        excess = size - tuning.max_mm
+        self._beyond_mm += (excess - self._beyond_mm) * (0.04 if self._beyond_ticks else 1.0)
+        self._beyond_ticks += 1
+        if self._beyond_ticks >= tuning.reach_ticks and self._beyond_mm >= tuning.reach_excess_mm:
+            self._reach = True
+
+    @property
+    def reach(self) -> bool:
+        """The tail needs reach: aims past ``max_mm`` go on in pressure space (`beyond`)."""
+        return self._reach
 
     def clipped(self, tick: int) -> None:
         """The aim at ``tick`` needed a set-point beyond a pressure limit: the tip could not
@@ -453,6 +528,7 @@ class TipFeedback:
             "offset_mm": [round(t20 * _SCALE, 2), round(t21 * _SCALE, 2)],
             "handover_mm": [round(v, 2) for v in self._offset],
             "ringing": self._ringing,
+            "reach": self._reach,
             "laps": None if self.laps is None else self.laps.figures(),
             "mocap_accepted": self.mocap_accepted,
             # Only the reasons that happened, as the net's counters: STATUS is one datagram.

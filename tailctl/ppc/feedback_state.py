@@ -52,6 +52,7 @@ CONFIG_KEYS = (
     "ppc.mode",
     "ppc.ahead_ticks",
     "ppc.feedback_max_mm",
+    "ppc.feedback_reach_mm",
     "ppc.mocap_latency_ms",
     "limits.min_kpa",
     "limits.max_kpa",
@@ -194,13 +195,14 @@ class FeedbackMemory:
         )
         if theta is None or cov is None or handover is None:
             return self._refuse("corrupt", "learned needs theta[6], cov[9], handover_mm[2]")
-        ringing = got.get("ringing")
-        if not isinstance(ringing, bool):
-            return self._refuse("corrupt", "learned.ringing is not true or false")
+        ringing, reach = got.get("ringing"), got.get("reach")
+        for name, flag in (("ringing", ringing), ("reach", reach)):
+            if not isinstance(flag, bool):
+                return self._refuse("corrupt", f"learned.{name} is not true or false")
         saved_at = data.get("saved_at")
         if not isinstance(saved_at, int | float) or not math.isfinite(saved_at):
             return self._refuse("corrupt", "saved_at is not a time")
-        learned = Learned(theta, cov, (handover[0], handover[1]), ringing)
+        learned = Learned(theta, cov, (handover[0], handover[1]), bool(ringing), bool(reach))
         why = implausible(learned, self.feedback.tuning)
         if why is not None:
             return self._refuse("corrupt", why)
@@ -270,6 +272,7 @@ class FeedbackMemory:
                     "cov": list(learned.cov),
                     "handover_mm": list(learned.handover_mm),
                     "ringing": learned.ringing,
+                    "reach": learned.reach,
                 },
             }
             text = (json.dumps(data, indent=1) + "\n").encode()

@@ -38,6 +38,7 @@ from tailctl.ppc.feedback import FeedbackTuning, TipFeedback
 from tailctl.ppc.laps import LapLearner, LapTuning
 from tailctl.ppc.linear import LinearMap, LinearMapError
 from tailctl.ppc.models import LoadedNet, ModelError, load_net, models_dir
+from tailctl.ppc.reach import kpa_per_mm
 
 MODES = ("ik-only", "ppc", "ppc-ahead", "ppc-ikp", "linear", "linear-ahead")
 #: Networks each mode needs (``ik`` may be swapped for ``ik_gru`` by the evaluation).
@@ -135,6 +136,10 @@ class Pipeline:
         self.fused = fused
         self.ik = ik
         self._chains: dict[str, Chain] = {}
+        #: Pressures per mm of aim past the IK's part (`TipFeedback.beyond`), by chain, and
+        #: why a chain has none (an IK whose pressures do not follow the target).
+        self._reach: dict[str, np.ndarray] = {}
+        self.reach_error: str | None = None
         self._mode = ""
         self._last_tick: int | None = None
         self.estimator = "estimator" if "estimator" in models.nets else "fk"
@@ -168,6 +173,13 @@ class Pipeline:
         chain = _chain_of(mode)
         if not mode.startswith("linear") and chain not in self._chains:
             self._chains[chain] = self._build(mode)
+            try:
+                self._reach[chain] = kpa_per_mm(self.models.nets[_needs(mode, self.ik)[0]])
+            except ModelError as exc:  # aims then stay within the IK's bound, as without reach
+                self.reach_error = str(exc)
+        if mode.startswith("linear"):
+            assert self.models.linear is not None
+            self._reach[chain] = np.asarray(self.models.linear.coef, dtype=np.float64)
         self._mode = mode
         self.reset()
 
@@ -229,11 +241,22 @@ class Pipeline:
         else:
             ik_in = ahead if self._mode == "ppc-ikp" else target
             out = self._chains[self._mode].step(target, ik_in)
+        if fb is not None and fb.beyond != (0.0, 0.0):
+            out = self._reached(out, fb.beyond)
         if not np.isfinite(out.p_cp).all():
             raise PipelineError(f"mode {self._mode}: non-finite set-point at tick {tick}")
         if fb is not None and (out.p_cp.min() <= self.min_kpa or out.p_cp.max() >= self.max_kpa):
             fb.clipped(aim_tick)
         return out
+
+    def _reached(self, out: TickOutput, beyond: tuple[float, float]) -> TickOutput:
+        """Reach: the set-points with the aim's part past the IK's bound along the IK's trend
+        (none when the IK has no trend: the aim then stops at the bound)."""
+        trend = self._reach.get(_chain_of(self._mode))
+        if trend is None:
+            return out
+        p = np.clip(out.p_cp + np.array(beyond) @ trend, self.min_kpa, self.max_kpa)
+        return TickOutput(p, out.p_md, out.t_md)
 
     def estimate(self, measured_kpa: np.ndarray) -> np.ndarray:
         """FK of the measured pressures: the end-point estimate (NaN without an FK net)."""
@@ -284,7 +307,11 @@ def feedback_from_config(cfg: Config, kind: type[TipFeedback] = TipFeedback) -> 
     period = 1.0 / cfg.control.rate_hz
     return kind(
         ppc.feedback,
-        FeedbackTuning(lag_ticks=ppc.ahead_ticks, max_mm=ppc.feedback_max_mm),
+        FeedbackTuning(
+            lag_ticks=ppc.ahead_ticks,
+            max_mm=ppc.feedback_max_mm,
+            reach_mm=ppc.feedback_reach_mm,
+        ),
         mocap_timeout_ticks=max(1, round(ppc.mocap_timeout_ms / 1000.0 / period)),
         period_s=period,
         laps=LapLearner(LapTuning(max_mm=ppc.feedback_max_mm)) if ppc.lap_learning else None,
