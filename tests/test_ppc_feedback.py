@@ -453,6 +453,37 @@ def test_eval_closed_loop_with_feedback_beats_open_loop_on_a_held_out_tail(cfg: 
     assert rows["mocap"]["nrmse_pct"] < 0.6 * rows["off"]["nrmse_pct"]
 
 
+@pytest.mark.parametrize("reach_mm", [60.0, 35.0])
+def test_a_camera_takes_the_shipped_models_further_on_a_continuum_tail_with_reach(
+    cfg: Config, reach_mm: float
+) -> None:
+    """The shipped models on continuum tail 3 (another mechanism, never trained on): its chain
+    goes half as far as it is aimed, and with a camera the loop finds within the warm-up lap
+    that the tail needs reach. Measured, circle at 75 mm/s: 5.5 % with reach, 9.2 % held to the
+    IK's bound (``reach_mm`` 35), 14.9 % open loop."""
+    from tailctl.evaluation import evaluate
+    from tailctl.ppc.models import SHIPPED_MODELS
+    from tailctl.ppc.pipeline import feedback_from_config, load_models
+
+    cfg = dataclasses.replace(cfg, ppc=dataclasses.replace(cfg.ppc, feedback_reach_mm=reach_mm))
+    fb = feedback_from_config(cfg)
+    assert fb is not None
+    run = evaluate.closed_loop(
+        cfg,
+        load_models(SHIPPED_MODELS),
+        evaluate.Case("circle", 75.0, loops=3),
+        cfg.ppc.mode,
+        feedback="mocap",
+        tail="tail-3",
+        tip_feedback=fb,
+        plant="continuum",
+    )
+    if reach_mm > cfg.ppc.feedback_max_mm:
+        assert fb.reach and run.row()["nrmse_pct"] < 7.0
+    else:
+        assert not fb.reach and run.row()["nrmse_pct"] > 8.0
+
+
 def test_the_config_offers_exactly_the_settings_the_feedback_knows() -> None:
     from tailctl.ppc.feedback import SETTINGS
 
