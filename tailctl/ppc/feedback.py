@@ -312,11 +312,14 @@ class TipFeedback:
             det = a00 * a11 - a01 * a10
             if det > 0.1:  # an inversion that would amplify tenfold is not trusted
                 cy, cz = (a11 * ry - a01 * rz) / det, (a00 * rz - a10 * ry) / det
-            if not self._reach:
-                size = math.hypot(cy - ty, cz - tz)
-                if size > tuning.max_mm or self._beyond_ticks:
-                    self._watch_reach(tick, ty, tz, size)
-            cy, cz = bounded(ty, tz, cy, cz, bound)
+            # `bounded`, written out: its size is also what reach watches.
+            dy, dz = cy - ty, cz - tz
+            size = math.hypot(dy, dz)
+            if not self._reach and (size > tuning.max_mm or self._beyond_ticks):
+                self._watch_reach(tick, ty, tz, size)
+            if size > bound:
+                k = bound / size
+                cy, cz = ty + dy * k, tz + dz * k
         row = tick % _HISTORY
         # The model's regressor is its own aim: the lap correction is what it cannot represent.
         self._aims[row] = (cy / _SCALE, cz / _SCALE)
