@@ -17,8 +17,9 @@ from tailctl.learn.nets import DEFAULT
 from tailctl.learn.ridge import fit_ridge
 from tailctl.ppc import chain
 from tailctl.ppc.chain import FusedChain, SeparateChain, lean_stream, net_stream
-from tailctl.ppc.feedback import FeedbackTuning, Learned, TipFeedback
+from tailctl.ppc.feedback import FeedbackTuning, TipFeedback
 from tailctl.ppc.lean import lean_net
+from tailctl.ppc.learned import Learned
 from tailctl.ppc.models import SHIPPED_MODELS, LoadedNet, load_net, open_session
 from tailctl.ppc.pipeline import Pipeline, PipelineError, load_models
 from tailctl.ppc.reach import kpa_per_mm

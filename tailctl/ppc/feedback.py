@@ -54,12 +54,12 @@ corrections, the aims in flight) is not.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
-from tailctl.config import PPCConfig
+from tailctl.ppc.feedback_tuning import FeedbackTuning
 from tailctl.ppc.laps import LapLearner
+from tailctl.ppc.learned import SCALE, Learned
 
 #: What the daemon can be told (``ppc.feedback``) and what can be in effect.
 SETTINGS = ("auto", "off", "estimate", "mocap")
@@ -68,107 +68,11 @@ SOURCES = ("off", "estimate", "mocap")  # also the feedback variants of every ev
 #: wrong marker or a swap, not the tip: it is dropped, never followed.
 MAX_JUMP_MM = 50.0
 JUMP_WINDOW_S = 0.25
-#: Scale of positions in the regression (mm): keeps it well conditioned.
-_SCALE = 100.0
 _HISTORY = 128  # ticks of aims kept for pairing (≫ the lag plus the mocap latency)
-
-
-@dataclass(frozen=True)
-class FeedbackTuning:
-    """Constants chosen by measurement on twin tails (docs/results.md, *Choosing the constants*)."""
-
-    lag_ticks: int = 8  # set-point → tip: an aim at tick j is observed at tick j
-    max_mm: float = PPCConfig.feedback_max_mm  # largest correction |c − T|
-    process: float = 3e-6  # random-walk variance of each parameter per tick
-    noise: float = 1e-4  # measurement variance, in (mm / 100)², of the estimate (one a tick)
-    #: The same for a mocap frame (the daemon hands the newest one a tick). The camera sees the
-    #: tip's ringing, which the estimate from the pressures smooths away: on an underdamped
-    #: continuum tail, learning at the estimate's variance took the tail's ringing for a turn
-    #: of the chain (camera 4.47 % worst against 1.95 % with the estimate, docs/results.md).
-    mocap_noise: float = 3e-4
-    prior: float = 1e-2  # initial parameter variance
-    leak: float = 1e-3  # pull towards the identity per update from the estimate (one a tick)
-    mocap_leak: float = 3e-4  # the same per mocap frame: the truth needs less of a prior
-    handover: float = 0.02  # smoothing of mocap − estimate per observed tick
-    workspace_mm: float = 120.0  # mocap frames outside this radius are dropped
-    #: The range of an axis' gain A_yy, A_zz the model may take, and the largest cross gain:
-    #: the chain measured 0.66–1.0 turned by 6–14° (85 and 75 mm/s). Beyond them it is an
-    #: axis the aims do not move, wandering with the offset (a torso yawing leaves Z still):
-    #: a gain of 0.1 there made the inversion refuse (det < 0.1) and the aims jump back to
-    #: the raw targets. So does a hold, whose one aim cannot tell a gain from an offset.
-    gain_range: tuple[float, float] = (0.4, 1.6)
-    max_cross: float = 0.5
-    #: Ringing (the module's docstring): the innovation through two stages of a high-pass (the
-    #: signal less its one-pole average at ``ring_smooth`` a tick, ≈ 3 Hz), RMS over ≈ 1 s,
-    #: over ``ring_mm`` for ``ring_ticks`` in a row. On the twin's tails a start or the bucket
-    #: pick stays above 4 mm for at most 52 ticks; the continuum's ringing loop stays above it
-    #: (docs/results.md). Then the pairs are low-passed by two stages of ``smooth`` a tick
-    #: (≈ 1 Hz).
-    ring_mm: float = 4.0
-    ring_ticks: int = 150  # … for this many ticks in a row: a start or a big move is shorter
-    ring_smooth: float = 0.3
-    smooth: float = 0.118
-    smooth_settle: int = 30  # ticks of consecutive pairs before a smoothed pair is used
-    smooth_leak: float = 7e-4  # the pull towards the identity per smoothed pair (one a tick)
-    #: Reach (the module's docstring): the largest correction once the model's own aim has
-    #: been beyond ``max_mm`` for ``reach_ticks`` in a row, lately by ``reach_excess_mm`` on
-    #: average (``reach_mm`` ≤ ``max_mm``: never). A twin tail's start goes 40 mm beyond for
-    #: under 50 ticks; a stiffer twin near its airflow limit 4–11 mm for longer; the
-    #: continuum's gain shortfall 11–86 mm for 100–1000 ticks (docs/results.md).
-    reach_mm: float = PPCConfig.feedback_reach_mm
-    reach_ticks: int = 100
-    reach_excess_mm: float = 12.0
-    #: A target faster than this says nothing of the chain's reach (faster than the twin's
-    #: airflow lets its tip go, ≈ 98 mm/s at peak: its aims run away at any bound), and
-    #: restarts the run.
-    reach_speed_mm_s: float = 90.0
-
-
-@dataclass(frozen=True)
-class Learned:
-    """What the feedback knows of the tail rather than of a path: the identified chain
-    (theta, row-major 3 × 2 with rows c_y, c_z, 1, in units of `_SCALE`), how sure it is of it
-    (the Kalman covariance, row-major 3 × 3: a restored model moves as slowly as the one that
-    was running), mocap − estimate (the estimator's error on this tail, for the hand-over),
-    whether the loop has rung on it (it learns from low-passed pairs) and whether it needs
-    reach (aims past ``max_mm`` go on in pressure space).
-    """
-
-    theta: tuple[float, ...]
-    cov: tuple[float, ...]
-    handover_mm: tuple[float, float]
-    ringing: bool = False
-    reach: bool = False
 
 
 #: A `Learned` as the tick reads it: the model pair, the hand-over offset, ringing, reach.
 _Restored = tuple[tuple[list[float], list[float]], tuple[float, float], bool, bool]
-
-
-def implausible(learned: Learned, tuning: FeedbackTuning) -> str | None:
-    """Why ``learned`` is not a state `TipFeedback` can reach (a corrupt or foreign file),
-    or None: the gains within `FeedbackTuning.gain_range` and ``max_cross``, the covariance
-    symmetric and positive definite, every offset inside the workspace."""
-    t, cov, handover = learned.theta, learned.cov, learned.handover_mm
-    if len(t) != 6 or len(cov) != 9 or len(handover) != 2:
-        return "theta needs 6 numbers, cov 9, handover_mm 2"
-    if not all(math.isfinite(v) for v in (*t, *cov, *handover)):
-        return "a number is not finite"
-    lo, hi = tuning.gain_range
-    cross = tuning.max_cross + 1e-9
-    if not (lo - 1e-9 <= t[0] <= hi + 1e-9 and lo - 1e-9 <= t[3] <= hi + 1e-9):
-        return f"gains {t[0]:.3g}, {t[3]:.3g} outside {lo:g}–{hi:g}"
-    if abs(t[1]) > cross or abs(t[2]) > cross:
-        return f"cross gains {t[1]:.3g}, {t[2]:.3g} beyond ±{tuning.max_cross:g}"
-    if learned.reach and tuning.reach_mm <= tuning.max_mm:
-        return f"reach, with reach_mm {tuning.reach_mm:g} not beyond max_mm {tuning.max_mm:g}"
-    offsets = (t[4] * _SCALE, t[5] * _SCALE, *handover)
-    if max(abs(v) for v in offsets) > tuning.workspace_mm:
-        return f"an offset beyond the workspace's {tuning.workspace_mm:g} mm"
-    c = np.array(cov).reshape(3, 3)
-    if not np.allclose(c, c.T, rtol=1e-6, atol=1e-12) or np.linalg.eigvalsh(c).min() <= 0.0:
-        return "cov is not symmetric positive definite"
-    return None
 
 
 def bounded(ty: float, tz: float, cy: float, cz: float, max_mm: float) -> tuple[float, float]:
@@ -308,7 +212,7 @@ class TipFeedback:
         if on:
             # theta rows are the regressors (c_y, c_z, 1), its columns the outputs (y, z).
             a00, a10, a01, a11, o0, o1 = self._model[0]
-            ry, rz = ty - o0 * _SCALE, tz - o1 * _SCALE
+            ry, rz = ty - o0 * SCALE, tz - o1 * SCALE
             det = a00 * a11 - a01 * a10
             if det > 0.1:  # an inversion that would amplify tenfold is not trusted
                 cy, cz = (a11 * ry - a01 * rz) / det, (a00 * rz - a10 * ry) / det
@@ -322,7 +226,7 @@ class TipFeedback:
                 cy, cz = ty + dy * k, tz + dz * k
         row = tick % _HISTORY
         # The model's regressor is its own aim: the lap correction is what it cannot represent.
-        self._aims[row] = (cy / _SCALE, cz / _SCALE)
+        self._aims[row] = (cy / SCALE, cz / SCALE)
         self._aimed[row] = tick
         self._clipped[row] = False
         if self.laps is not None:
@@ -425,7 +329,7 @@ class TipFeedback:
             self._smooth_tick = -2  # the low-pass restarts after the gap or the clipped aim
             return  # no aim for that tick (a gap, too long ago), or one the tail could not follow
         f0, f1 = self._aims[row]  # the regressor is (f0, f1, 1)
-        y, z = y / _SCALE, z / _SCALE
+        y, z = y / SCALE, z / SCALE
         if self._ringing:
             self._learn_smoothed(tick, f0, f1, y, z)
             return
@@ -458,7 +362,7 @@ class TipFeedback:
 
     def _listen(self, ey: float, ez: float) -> None:
         """The ringing detector: the RMS over ≈ 1 s of the innovation (``ey``, ``ez``, in units
-        of `_SCALE`), high-passed twice."""
+        of `SCALE`), high-passed twice."""
         r, a = self._ring, self.tuning.ring_smooth
         r[0] += a * (ey - r[0])
         r[1] += a * (ez - r[1])
@@ -467,7 +371,7 @@ class TipFeedback:
         r[5] += a * (hz - r[5])
         hy, hz = hy - r[4], hz - r[5]
         r[2] += 0.02 * (hy * hy + hz * hz - r[2])
-        loud = r[2] * _SCALE * _SCALE > self.tuning.ring_mm * self.tuning.ring_mm
+        loud = r[2] * SCALE * SCALE > self.tuning.ring_mm * self.tuning.ring_mm
         r[3] = r[3] + 1.0 if loud else 0.0
         if r[3] >= self.tuning.ring_ticks:
             self._ringing = True
@@ -476,7 +380,7 @@ class TipFeedback:
         self, f0: float, f1: float, y: float, z: float, leak: float, noise: float
     ) -> tuple[float, float]:
         """One Kalman step of theta on the regressor (f0, f1, 1) and the tip (y, z), in units
-        of `_SCALE`; returns the innovation (the tip less the model's prediction before it)."""
+        of `SCALE`; returns the innovation (the tip less the model's prediction before it)."""
         t, c = self._model
         k0 = c[0] * f0 + c[1] * f1 + c[2]  # cov · phi
         k1 = c[3] * f0 + c[4] * f1 + c[5]
@@ -528,7 +432,7 @@ class TipFeedback:
         t00, t01, t10, t11, t20, t21 = self._model[0]
         return {
             "gain": [[round(t00, 3), round(t10, 3)], [round(t01, 3), round(t11, 3)]],
-            "offset_mm": [round(t20 * _SCALE, 2), round(t21 * _SCALE, 2)],
+            "offset_mm": [round(t20 * SCALE, 2), round(t21 * SCALE, 2)],
             "handover_mm": [round(v, 2) for v in self._offset],
             "ringing": self._ringing,
             "reach": self._reach,

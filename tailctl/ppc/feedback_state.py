@@ -30,7 +30,9 @@ from typing import TYPE_CHECKING, Any
 import structlog
 
 from tailctl.config import Config
-from tailctl.ppc.feedback import FeedbackTuning, Learned, TipFeedback, implausible
+from tailctl.ppc.feedback import TipFeedback
+from tailctl.ppc.feedback_tuning import FeedbackTuning
+from tailctl.ppc.learned import Learned, implausible
 from tailctl.ppc.metadata import sha256_file
 from tailctl.telemetry.recorder import write_atomic
 
@@ -235,7 +237,7 @@ class FeedbackMemory:
         if keys:
             out.append(("other config", ", ".join(keys)))
         if theirs.get("tuning") != self.basis["tuning"]:
-            out.append(("other tuning", "tailctl.ppc.feedback.FeedbackTuning"))
+            out.append(("other tuning", "tailctl.ppc.feedback_tuning.FeedbackTuning"))
         if not out:
             return "corrupt", "the fingerprint does not match the basis"
         (first, detail), rest = out[0], out[1:]

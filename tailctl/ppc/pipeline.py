@@ -34,7 +34,8 @@ import numpy as np
 
 from tailctl.config import N_CHANNELS, Config
 from tailctl.ppc.chain import Chain, FusedChain, SeparateChain, TickOutput, lean_stream
-from tailctl.ppc.feedback import FeedbackTuning, TipFeedback
+from tailctl.ppc.feedback import TipFeedback
+from tailctl.ppc.feedback_tuning import FeedbackTuning
 from tailctl.ppc.laps import LapLearner, LapTuning
 from tailctl.ppc.linear import LinearMap, LinearMapError
 from tailctl.ppc.models import LoadedNet, ModelError, load_net, models_dir
