@@ -9,7 +9,8 @@ from tailctl.config import PPCConfig
 
 @dataclass(frozen=True)
 class FeedbackTuning:
-    """Constants chosen by measurement on twin tails (docs/results.md, *Choosing the constants*)."""
+    """Constants chosen by measurement on twin tails, and for reach on continuum tails 3 and 7
+    too (docs/results.md, *Choosing the constants* and *Reach*)."""
 
     lag_ticks: int = 8  # set-point → tip: an aim at tick j is observed at tick j
     max_mm: float = PPCConfig.feedback_max_mm  # largest correction |c − T|

@@ -55,7 +55,7 @@ class LapLearner:
         self._targets = np.zeros((n, 2))
         self._target_tick = np.full(n, -1, dtype=np.int64)
         self._copied = True  # the numpy copy holds every target aimed
-        self._error_y = [0.0] * n  # by axis, so a window's sum is one sum() of a slice
+        self._error_y = [0.0] * n  # by axis: scalars for the kept sums, columns for numpy
         self._error_z = [0.0] * n
         self._error_tick = [-1] * n
         # The newest run of consecutive ticks that all have an error, and the sums of the
