@@ -112,12 +112,22 @@ def metadata(name: str, hidden: int, fc1: int, cell: str = "lstm") -> md.ModelMe
 
 
 def export_net(
-    directory: Path, name: str, hidden: int = 8, fc1: int = 6, cell: str = "lstm", seed: int = 0
+    directory: Path,
+    name: str,
+    hidden: int = 8,
+    fc1: int = 6,
+    cell: str = "lstm",
+    seed: int = 0,
+    flat: bool = False,
 ) -> md.ModelMetadata:
-    """Write ``<name>.onnx``, ``<name>.seq.onnx`` and ``<name>.json`` with random weights."""
+    """Write ``<name>.onnx``, ``<name>.seq.onnx`` and ``<name>.json`` with random weights
+    (``flat``: a read-out of zero weights, so the outputs never move with the inputs)."""
     torch.manual_seed(seed)
     meta = metadata(name, hidden, fc1, cell)
     net = StreamNet(meta).eval()
+    if flat:
+        with torch.no_grad():
+            net.fc2.weight.zero_()
     n_in = len(meta.inputs)
     state = torch.zeros(1, 1, hidden)
     states = (state, state) if cell == "lstm" else (state,)
