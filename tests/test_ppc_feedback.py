@@ -144,16 +144,19 @@ def test_the_correction_is_bounded() -> None:
             fb.observe(tick, hopeless.tip(t))
 
 
-#: A tail of another mechanism on the twin's models: short of its aims, and a sag (continuum
-#: tail 3 on the shipped models went 0.44 of the aim, 18 mm low, open loop).
+#: A tail of another mechanism on the twin's models, milder than the real one: short of its
+#: aims, and a sag (continuum tail 3 on the shipped models went 0.44 of the aim, 18 mm low,
+#: open loop), so that a 60 mm reach covers every aim of a 60 mm circle.
 FAR_SHORT = AffinePlant(np.eye(2) * 0.55, np.array([0.0, -3.0]))
 
 
-def _reach_run(tuning: FeedbackTuning) -> tuple[np.ndarray, TipFeedback, list[int]]:
-    """Five circles at 75 mm/s with a camera on `FAR_SHORT`: the tip error per tick, the
-    feedback, and the ticks whose aim had a part beyond the IK's bound."""
+def _reach_run(
+    tuning: FeedbackTuning, speed_mm_s: float = 75.0
+) -> tuple[np.ndarray, TipFeedback, list[int]]:
+    """Five circles with a camera on `FAR_SHORT`: the tip error per tick, the feedback, and
+    the ticks whose aim had a part beyond the IK's bound."""
     fb = TipFeedback("auto", tuning)
-    targets = np.concatenate([circle(speed_mm_s=75.0)] * 5)
+    targets = np.concatenate([circle(speed_mm_s=speed_mm_s)] * 5)
     aims: dict[int, np.ndarray] = {}
     errors, beyond = [], []
     for tick in range(len(targets) - LAG):
@@ -185,6 +188,16 @@ def test_a_tail_far_short_of_its_aims_gets_reach_and_reaches() -> None:
     assert beyond[0] >= tuning.reach_ticks  # nothing went on before the tail showed it needs it
     assert capped[-lap:].mean() > 5.0  # held to the bound, it stays millimetres short
     assert errors[-lap:].mean() < 0.1 * capped[-lap:].mean()
+
+
+def test_a_target_faster_than_the_tail_can_go_does_not_get_reach() -> None:
+    """The same tail on circles at 120 mm/s, past what the twin's airflow lets a tip do:
+    its aims are as far beyond, but at that speed they would run to any bound."""
+    tuning = FeedbackTuning(lag_ticks=LAG)
+    _, fb, beyond = _reach_run(tuning, speed_mm_s=120.0)
+    assert not fb.reach and beyond == []
+    _, slower, _ = _reach_run(dataclasses.replace(tuning, reach_speed_mm_s=150.0), 120.0)
+    assert slower.reach  # the speed, not the distance, kept it off
 
 
 def test_aims_a_few_mm_past_the_bound_do_not_get_reach() -> None:
