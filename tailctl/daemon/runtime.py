@@ -268,6 +268,8 @@ class Runtime:
         model = getattr(pipeline, "feedback", None)
         if model is not None:
             out.update(model.figures())
+            if latest is not None:  # … and whether the camera's frames or the estimate they check
+                out["in_effect"] = model.learns_from
             memory = self.memory
             out["state"] = (
                 {"loaded": False, "why": "not kept"} if memory is None else memory.status()

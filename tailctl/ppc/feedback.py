@@ -21,7 +21,10 @@ right tick, and a lead term kicks at every corner.
 ``y`` is the mocap tip while it is fresh (a lab's camera), otherwise the FK estimate from the
 measured pressures (on the quadruped). The estimate cannot see the nets' own model error, so
 while mocap runs the difference mocap − estimate is tracked, and the estimate is corrected by
-it after mocap drops out: the hand-over keeps what mocap taught instead of jumping.
+it after mocap drops out: the hand-over keeps what mocap taught instead of jumping. When the
+camera sees the tail ring and the estimate is otherwise right (models trained on this tail),
+the feedback learns from the estimate with the camera's offset instead of from the frames
+(`tailctl.ppc.camera_check`).
 
 The model is learned from every tick's pair (aim, tip) until the loop rings: on a lightly
 damped tail the tip's ringing moves the model, whose aims feed it back, and with a camera
@@ -57,6 +60,7 @@ import math
 
 import numpy as np
 
+from tailctl.ppc.camera_check import CameraCheck
 from tailctl.ppc.feedback_tuning import FeedbackTuning
 from tailctl.ppc.laps import LapLearner
 from tailctl.ppc.learned import SCALE, Learned
@@ -126,6 +130,8 @@ class TipFeedback:
         self._now = 0  # the newest tick seen
         self._mocap_last = (0.0, 0.0)
         self._offset = (0.0, 0.0)  # mocap − estimate, for the hand-over
+        #: Whether, in ``auto``, the frames or the estimate they calibrate are learned from.
+        self.camera = CameraCheck()
         # The ringing detector: the first high-pass stage's average (y, z), the power, the
         # ticks it has been loud, the second stage's average (y, z). Then the two-stage
         # low-pass of the pairs (f0, f1, y, z twice) with its last tick.
@@ -192,6 +198,7 @@ class TipFeedback:
             self._model, self._offset, self._ringing, self._reach = restored
         self._beyond_ticks, self._beyond_mm = 0, 0.0
         self.beyond = (0.0, 0.0)
+        self.camera.reset()
         self._aimed = [-1] * _HISTORY
         self._est_tick = [-1] * _HISTORY
         if self.laps is not None:
@@ -283,8 +290,10 @@ class TipFeedback:
         row = tick % _HISTORY
         self._est[row] = (ey, ez)
         self._est_tick[row] = tick
-        if self.source == "estimate":
-            y, z = ey + self._offset[0], ez + self._offset[1]
+        source = self.source
+        if source == "estimate" or (source == "mocap" and self.camera.use_estimate):
+            oy, oz = self._offset if source == "estimate" else self.camera.offset
+            y, z = ey + oy, ez + oz
             self._learn(tick, y, z, self.tuning.leak, self.tuning.noise)
             if self.laps is not None:
                 self.laps.learn(tick, (y, z))
@@ -311,6 +320,10 @@ class TipFeedback:
         if self._est_tick[row] == tick:
             (ey, ez), (oy, oz), h = self._est[row], self._offset, self.tuning.handover
             self._offset = (oy + h * (y - ey - oy), oz + h * (z - ez - oz))
+            if self.setting == "auto":
+                self.camera.frame(y - ey, z - ez)
+        if self.camera.use_estimate:
+            return  # `observe` learns from the estimate this frame calibrates
         if self.setting in ("auto", "mocap"):
             self._learn(tick, y, z, self.tuning.mocap_leak, self.tuning.mocap_noise)
             if self.laps is not None:
@@ -427,10 +440,17 @@ class TipFeedback:
         self._model = ([a00, a01, a10, a11, b0, b1], cov)
         return ey, ez
 
+    @property
+    def learns_from(self) -> str:
+        """The tip the model learns from now: `source`, or estimate+mocap (the estimate with
+        the camera's offset, `tailctl.ppc.camera_check`); `tailctl status`'s ``in_effect``."""
+        source = self.source
+        return "estimate+mocap" if source == "mocap" and self.camera.use_estimate else source
+
     def figures(self) -> dict[str, object]:
         """For `tailctl status`: the model and the mocap counts."""
         t00, t01, t10, t11, t20, t21 = self._model[0]
-        return {
+        out: dict[str, object] = {
             "gain": [[round(t00, 3), round(t10, 3)], [round(t01, 3), round(t11, 3)]],
             "offset_mm": [round(t20 * SCALE, 2), round(t21 * SCALE, 2)],
             "handover_mm": [round(v, 2) for v in self._offset],
@@ -438,6 +458,12 @@ class TipFeedback:
             "reach": self._reach,
             "laps": None if self.laps is None else self.laps.figures(),
             "mocap_accepted": self.mocap_accepted,
-            # Only the reasons that happened, as the net's counters: STATUS is one datagram.
-            "mocap_dropped": {k: n for k, n in self.mocap_dropped.items() if n},
         }
+        # Only what happened, as the net's counters: STATUS is one datagram.
+        dropped = {k: n for k, n in self.mocap_dropped.items() if n}
+        if dropped:
+            out["mocap_dropped"] = dropped
+        camera = self.camera.rms()
+        if camera is not None:
+            out["camera_mm"] = [round(v, 2) for v in camera]  # ringing, drift
+        return out
