@@ -31,7 +31,8 @@ damped tail the tip's ringing moves the model, whose aims feed it back, and with
 and another tail's models the loop sustained 11–17 mm RMS at the tail's mode (continuum tails
 3 and 7). A loop whose innovation stays loud above ≈ 3 Hz for 3 s has rung; from then on it
 learns from the pairs low-passed (aim and tip alike, so the affine fit is unchanged), which
-no longer carry the mode (`FeedbackTuning.ring_mm`).
+no longer carry the mode (`FeedbackTuning.ring_mm`), and the aims' correction goes through
+a notch at the loop's oscillation (`tailctl.ppc.notch`).
 
 On a path that repeats, `tailctl.ppc.laps` adds what the affine model cannot represent: a
 correction per phase of the lap, learned from the earlier laps' error (``laps``).
@@ -64,6 +65,7 @@ from tailctl.ppc.camera_check import CameraCheck
 from tailctl.ppc.feedback_tuning import FeedbackTuning
 from tailctl.ppc.laps import LapLearner
 from tailctl.ppc.learned import SCALE, Learned
+from tailctl.ppc.notch import Notch
 
 #: What the daemon can be told (``ppc.feedback``) and what can be in effect.
 SETTINGS = ("auto", "off", "estimate", "mocap")
@@ -137,6 +139,7 @@ class TipFeedback:
         # low-pass of the pairs (f0, f1, y, z twice) with its last tick.
         self._ring = [0.0] * 6
         self._ringing = False
+        self._notch = Notch(self.tuning.notch_hz, self.tuning.notch_q, period_s)
         self._listened = -1  # the newest tick the detector heard
         self._smooth = [0.0] * 8
         self._smooth_tick = -2
@@ -199,6 +202,7 @@ class TipFeedback:
         self._beyond_ticks, self._beyond_mm = 0, 0.0
         self.beyond = (0.0, 0.0)
         self.camera.reset()
+        self._notch.reset()
         self._aimed = [-1] * _HISTORY
         self._est_tick = [-1] * _HISTORY
         if self.laps is not None:
@@ -240,6 +244,9 @@ class TipFeedback:
             dy, dz = self.laps.correction(tick, (ty, tz))
             if (dy or dz) and on:
                 cy, cz = bounded(ty, tz, cy + dy, cz + dz, bound)
+        if self._ringing and on:
+            dy, dz = self._notch.step(cy - ty, cz - tz)
+            cy, cz = bounded(ty, tz, ty + dy, tz + dz, bound)
         if self._reach:
             iy, iz = bounded(ty, tz, cy, cz, tuning.max_mm)
             self.beyond = (cy - iy, cz - iz)

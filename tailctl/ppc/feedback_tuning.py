@@ -45,6 +45,11 @@ class FeedbackTuning:
     smooth: float = 0.118
     smooth_settle: int = 30  # ticks of consecutive pairs before a smoothed pair is used
     smooth_leak: float = 7e-4  # the pull towards the identity per smoothed pair (one a tick)
+    #: … and the aims' correction goes through a notch (`tailctl.ppc.notch`) where the camera
+    #: loop oscillated on the continuum tails with the shipped models (2–3 Hz, below the
+    #: tail's 3.5 Hz mode): wide, to take in the spread between tails.
+    notch_hz: float = 2.5
+    notch_q: float = 0.7
     #: Reach (the module's docstring): the largest correction once the model's own aim has
     #: been beyond ``max_mm`` for ``reach_ticks`` in a row, lately by ``reach_excess_mm`` on
     #: average (``reach_mm`` ≤ ``max_mm``: never). A twin tail's start goes 40 mm beyond for
