@@ -23,6 +23,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from tailctl.ppc.highpass import HighPass
+
 
 @dataclass(frozen=True)
 class CameraCheckTuning:
@@ -49,9 +51,10 @@ class CameraCheck:
 
     def reset(self) -> None:
         """A new start or a gap in the frames: the filters start again, the frames are used."""
-        # Two high-pass stages' averages (y, z twice), the fast and the slow offset (y, z
-        # each), the two powers: plain floats, a handful of products a frame.
-        self._s = [0.0] * 10
+        # The fast and the slow offset (y, z each), the two powers: plain floats, a handful of
+        # products a frame.
+        self._pass = HighPass(self.tuning.high_pass)
+        self._s = [0.0] * 6
         self._frames = 0
         self._unseen = (1.0, 1.0)  # the share of each power's average not yet from frames
         self.use_estimate = False
@@ -61,27 +64,22 @@ class CameraCheck:
         """One frame's camera − estimate (mm), for the same tick."""
         t, s = self.tuning, self._s
         if self._frames == 0:  # the filters start from the first frame
-            s[:] = [dy, dz, 0.0, 0.0, dy, dz, dy, dz, 0.0, 0.0]
+            self._pass.start(dy, dz)
+            s[:] = [dy, dz, dy, dz, 0.0, 0.0]
         self._frames += 1
-        a = t.high_pass
-        s[0] += a * (dy - s[0])
-        s[1] += a * (dz - s[1])
-        hy, hz = dy - s[0], dz - s[1]
-        s[2] += a * (hy - s[2])
-        s[3] += a * (hz - s[3])
-        hy, hz = hy - s[2], hz - s[3]
-        s[8] += t.power * (hy * hy + hz * hz - s[8])
-        s[4] += t.fast * (dy - s[4])
-        s[5] += t.fast * (dz - s[5])
-        s[6] += t.slow * (dy - s[6])
-        s[7] += t.slow * (dz - s[7])
-        gy, gz = s[4] - s[6], s[5] - s[7]
-        s[9] += t.drift * (gy * gy + gz * gz - s[9])
-        self.offset = (s[4], s[5])
+        hy, hz = self._pass.step(dy, dz)
+        s[4] += t.power * (hy * hy + hz * hz - s[4])
+        s[0] += t.fast * (dy - s[0])
+        s[1] += t.fast * (dz - s[1])
+        s[2] += t.slow * (dy - s[2])
+        s[3] += t.slow * (dz - s[3])
+        gy, gz = s[0] - s[2], s[1] - s[3]
+        s[5] += t.drift * (gy * gy + gz * gz - s[5])
+        self.offset = (s[0], s[1])
         # Each power is an average started from zero: divided by the share that came from
         # frames, neither reads low over the first seconds.
-        u8, u9 = self._unseen
-        self._unseen = (u8 * (1.0 - t.power), u9 * (1.0 - t.drift))
+        up, ud = self._unseen
+        self._unseen = (up * (1.0 - t.power), ud * (1.0 - t.drift))
         if self._frames < t.settle_frames:
             return
         ringing, drift = self._rms()
@@ -98,5 +96,5 @@ class CameraCheck:
         return self._rms() if self._frames else None
 
     def _rms(self) -> tuple[float, float]:
-        u8, u9 = self._unseen
-        return math.sqrt(self._s[8] / (1.0 - u8)), math.sqrt(self._s[9] / (1.0 - u9))
+        up, ud = self._unseen
+        return math.sqrt(self._s[4] / (1.0 - up)), math.sqrt(self._s[5] / (1.0 - ud))

@@ -63,6 +63,7 @@ import numpy as np
 
 from tailctl.ppc.camera_check import CameraCheck
 from tailctl.ppc.feedback_tuning import FeedbackTuning
+from tailctl.ppc.highpass import HighPass
 from tailctl.ppc.laps import LapLearner
 from tailctl.ppc.learned import SCALE, Learned
 from tailctl.ppc.notch import Notch
@@ -134,10 +135,10 @@ class TipFeedback:
         self._offset = (0.0, 0.0)  # mocap − estimate, for the hand-over
         #: Whether, in ``auto``, the frames or the estimate they calibrate are learned from.
         self.camera = CameraCheck()
-        # The ringing detector: the first high-pass stage's average (y, z), the power, the
-        # ticks it has been loud, the second stage's average (y, z). Then the two-stage
-        # low-pass of the pairs (f0, f1, y, z twice) with its last tick.
-        self._ring = [0.0] * 6
+        # The ringing detector: its high-pass, then the power and the ticks it has been loud.
+        # Then the two-stage low-pass of the pairs (f0, f1, y, z twice) with its last tick.
+        self._ring_pass = HighPass(self.tuning.ring_smooth)
+        self._ring = [0.0, 0.0]
         self._ringing = False
         self._notch = Notch(self.tuning.notch_hz, self.tuning.notch_q, period_s)
         self._listened = -1  # the newest tick the detector heard
@@ -383,17 +384,12 @@ class TipFeedback:
     def _listen(self, ey: float, ez: float) -> None:
         """The ringing detector: the RMS over ≈ 1 s of the innovation (``ey``, ``ez``, in units
         of `SCALE`), high-passed twice."""
-        r, a = self._ring, self.tuning.ring_smooth
-        r[0] += a * (ey - r[0])
-        r[1] += a * (ez - r[1])
-        hy, hz = ey - r[0], ez - r[1]
-        r[4] += a * (hy - r[4])
-        r[5] += a * (hz - r[5])
-        hy, hz = hy - r[4], hz - r[5]
-        r[2] += 0.02 * (hy * hy + hz * hz - r[2])
-        loud = r[2] * SCALE * SCALE > self.tuning.ring_mm * self.tuning.ring_mm
-        r[3] = r[3] + 1.0 if loud else 0.0
-        if r[3] >= self.tuning.ring_ticks:
+        r = self._ring
+        hy, hz = self._ring_pass.step(ey, ez)
+        r[0] += 0.02 * (hy * hy + hz * hz - r[0])
+        loud = r[0] * SCALE * SCALE > self.tuning.ring_mm * self.tuning.ring_mm
+        r[1] = r[1] + 1.0 if loud else 0.0
+        if r[1] >= self.tuning.ring_ticks:
             self._ringing = True
 
     def _update(
