@@ -8,6 +8,8 @@ import math
 import numpy as np
 import pytest
 
+from tailctl.config import Config, with_backend
+from tailctl.control.safety import Command, State
 from tailctl.ppc.camera_check import CameraCheck, CameraCheckTuning
 from tailctl.ppc.feedback import FeedbackTuning, TipFeedback
 from tailctl.ppc.trajectories import circle
@@ -127,3 +129,41 @@ def test_a_pause_starts_the_choice_again() -> None:
     _, fb = _track(CameraCheckTuning())
     fb.reset()
     assert fb.learns_from == "mocap" and "camera_mm" not in fb.figures()
+
+
+@pytest.fixture
+def cfg() -> Config:
+    return with_backend(Config(), "mock")
+
+
+def test_the_daemons_status_says_which_tip_it_learns_from(cfg: Config) -> None:
+    """On the twin a camera sees no ringing the estimate misses; with the check told to turn at
+    any ringing at all, the running daemon's STATUS says it now learns from the estimate."""
+    from tailctl.daemon import LockStep, Runtime
+    from tailctl.ppc.pipeline import pipeline_from_config
+    from tailctl.sim import SimRig
+
+    path = circle(speed_mm_s=75.0)
+    seen = {}
+    for name, tuning in (
+        ("default", CameraCheckTuning()),
+        ("eager", CameraCheckTuning(ringing_on_mm=0.0, ringing_off_mm=0.0)),
+    ):
+        with SimRig(cfg) as rig:
+            pipeline = pipeline_from_config(rig.cfg)
+            assert pipeline.feedback is not None
+            pipeline.feedback.camera = CameraCheck(tuning)
+            runtime = Runtime(rig.cfg, rig.hardware, pipeline=pipeline)
+            inputs = runtime.daemon.inputs
+            steps = LockStep(runtime.daemon, rig.twin.step)
+            inputs.put_command(Command.RESUME, steps.now)
+            for i in range(300):
+                inputs.put_targets(path[(i + np.arange(16)) % len(path)], steps.now, seq=i)
+                inputs.put_mocap(tuple(rig.twin.tip_mm), steps.now)
+                record = steps.tick()
+            assert record.state is State.RUN and record.feedback == "mocap"
+            seen[name] = runtime.status()["feedback"]
+    assert seen["default"]["in_effect"] == "mocap"
+    assert seen["eager"]["in_effect"] == "estimate+mocap"
+    ringing, drift = seen["default"]["camera_mm"]
+    assert ringing < CameraCheckTuning().ringing_on_mm and drift < 3.5
