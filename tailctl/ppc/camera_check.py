@@ -11,11 +11,11 @@ watched, per frame:
 - its part above ≈ 3 Hz (two stages of a high-pass, RMS over ≈ 1 s) is what the camera sees
   that the estimate does not: under 0.6 mm on the twin's tails, 1–3 mm on a ringing one;
 - its part below ≈ 1 Hz, less the slow offset, is how far the estimate is from the tip over a
-  path: at most 1.5 mm when the models fit the tail, 4–40 mm when they were trained on another.
+  path: at most 3 mm when the models fit the tail, 4–40 mm when they were trained on another.
 
 While the first is loud and the second quiet, the feedback learns from the estimate plus the
 camera's offset (followed at ≈ 1 Hz: the camera below that, the estimate above it); otherwise
-from the frames. The choice is made again after every start: it takes ≈ 1 s of frames.
+from the frames. The choice is made again after every start: it takes 2 s of frames or more.
 """
 
 from __future__ import annotations

@@ -1,12 +1,12 @@
 """A notch filter on a 2-vector, one sample a tick: what a ringing loop must not feed back.
 
 Once the camera loop has rung (`tailctl.ppc.feedback`), the aims still carried the loop's
-oscillation: on the continuum tails with the shipped models, 60–85 % of the tip's error was at
-1.5–4 Hz with the camera, none open loop. A notch there takes it out of the aims' correction
+oscillation: on the continuum tails with the shipped models, 60–85 % of the tip's error was
+above 1 Hz with the camera, none open loop. A notch there takes it out of the aims' correction
 and passes a lap's own frequencies (0.2–0.5 Hz), late by 7–16° (the default notch): a cost on
 a large correction, measured as smaller than the oscillation it removes (docs/results.md,
-*A loop that rings*). A biquad (the audio cookbook's notch), in scalar arithmetic: it runs on
-the tick.
+*A notch once the loop has rung*). A biquad (the audio cookbook's notch), in scalar
+arithmetic: it runs on the tick.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ class Notch:
         self.reset()
 
     def reset(self) -> None:
+        """Start again, at rest on the next sample."""
         self._state: list[list[float]] | None = None  # per axis: x[n-1], x[n-2], y[n-1], y[n-2]
 
     def step(self, x0: float, x1: float) -> tuple[float, float]:
