@@ -82,7 +82,7 @@ def test_the_first_seconds_read_neither_power_low() -> None:
             early = check.rms()
     late = check.rms()
     assert early is not None and late is not None
-    assert early == pytest.approx(late, rel=0.35)
+    assert early == pytest.approx(late, rel=0.1)  # read raw, the early ones are 17 % and 35 % low
 
 
 def _track(check: CameraCheckTuning, setting: str = "auto") -> tuple[float, TipFeedback]:
