@@ -13,7 +13,8 @@ from tailctl.control.safety import Command, State
 from tailctl.ppc.camera_check import CameraCheck, CameraCheckTuning
 from tailctl.ppc.feedback import FeedbackTuning, TipFeedback
 from tailctl.ppc.trajectories import circle
-from tests.test_ppc_feedback import LAG, SHRUNK_TURNED, _whole_aim
+from tests.test_ppc_feedback import LAG, SHRUNK_TURNED, AffinePlant
+from tests.test_ppc_feedback import _track as track
 
 TICK_S = 0.02
 CAMERA_OFFSET = np.array([2.0, -1.0])  # where the camera puts the tip, less the estimate
@@ -91,19 +92,17 @@ def _track(check: CameraCheckTuning, setting: str = "auto") -> tuple[float, TipF
     fb = TipFeedback(setting, FeedbackTuning(lag_ticks=LAG))
     fb.camera = CameraCheck(check)
     path = circle(speed_mm_s=75.0)
-    targets = np.concatenate([path] * 4)
+    plant = AffinePlant(SHRUNK_TURNED.gain, SHRUNK_TURNED.offset + CAMERA_OFFSET)
     rng = np.random.default_rng(0)
-    aims: dict[int, np.ndarray] = {}
-    errors = []
-    for tick in range(len(targets) - LAG):
-        aims[tick + LAG] = _whole_aim(fb, tick + LAG, targets[tick + LAG])
-        if tick in aims:
-            estimate = SHRUNK_TURNED.tip(aims[tick])
-            tip = estimate + CAMERA_OFFSET
-            fb.observe(tick, estimate)
-            frame = tip + _ringing(tick, 3.0) + rng.normal(0.0, 0.2, 2)
-            fb.mocap(tick, frame, now=tick)
-            errors.append(np.linalg.norm(tip - targets[tick]))
+    errors = track(
+        fb,
+        plant,
+        path,
+        loops=4,
+        mocap=True,
+        estimate=lambda tip: tip - CAMERA_OFFSET,
+        frame=lambda tick, tip: tip + _ringing(tick, 3.0) + rng.normal(0.0, 0.2, 2),
+    )
     return float(np.mean(errors[-len(path) :])), fb
 
 

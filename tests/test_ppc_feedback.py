@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -36,10 +37,17 @@ def _whole_aim(fb: TipFeedback, tick: int, target: np.ndarray) -> np.ndarray:
 
 
 def _track(
-    fb: TipFeedback, plant: AffinePlant, path: np.ndarray, loops: int, mocap: bool = False
+    fb: TipFeedback,
+    plant: AffinePlant,
+    path: np.ndarray,
+    loops: int,
+    mocap: bool = False,
+    estimate: Callable[[np.ndarray], np.ndarray] | None = None,
+    frame: Callable[[int, np.ndarray], np.ndarray] | None = None,
 ) -> np.ndarray:
-    """Tip error per tick while the feedback aims along ``loops`` repeats of ``path``; the
-    true tip is the estimate, and with ``mocap`` also a mocap frame every tick."""
+    """Tip error per tick while the feedback aims along ``loops`` repeats of ``path``. The
+    estimate is the true tip (or ``estimate(tip)``); with ``mocap`` a mocap frame every tick,
+    the tip itself (or ``frame(tick, tip)``)."""
     targets = np.concatenate([path] * loops)
     aims: dict[int, np.ndarray] = {}
     errors = []
@@ -47,9 +55,9 @@ def _track(
         aims[tick + LAG] = _whole_aim(fb, tick + LAG, targets[tick + LAG])
         if tick in aims:
             y = plant.tip(aims[tick])
-            fb.observe(tick, y)
+            fb.observe(tick, y if estimate is None else estimate(y))
             if mocap:
-                fb.mocap(tick, y, now=tick)
+                fb.mocap(tick, y if frame is None else frame(tick, y), now=tick)
             errors.append(np.linalg.norm(y - targets[tick]))
     return np.array(errors)
 
