@@ -251,11 +251,12 @@ class Runtime:
     def _feedback_status(self) -> dict[str, Any]:
         """The configured setting, what is in effect, and the identified model of the chain."""
         latest = self.daemon.latest
-        out: dict[str, Any] = {
-            "setting": self.cfg.ppc.feedback,
-            "in_effect": "off" if latest is None else latest.feedback,
-        }
         pipeline = self.daemon.pipeline
+        model = getattr(pipeline, "feedback", None)
+        in_effect = "off" if latest is None else latest.feedback
+        if latest is not None and model is not None:
+            in_effect = model.learns_from  # … and whether from the frames or the estimate
+        out: dict[str, Any] = {"setting": self.cfg.ppc.feedback, "in_effect": in_effect}
         estimator = getattr(pipeline, "estimator", None)
         if estimator is not None:
             out["estimator"] = estimator  # the net the estimate comes from
@@ -265,11 +266,8 @@ class Runtime:
             error = getattr(pipeline, "reach_error", None)
             if error:
                 out["reach_error"] = error  # aims stay within the IK's bound
-        model = getattr(pipeline, "feedback", None)
         if model is not None:
             out.update(model.figures())
-            if latest is not None:  # … and whether the camera's frames or the estimate they check
-                out["in_effect"] = model.learns_from
             memory = self.memory
             out["state"] = (
                 {"loaded": False, "why": "not kept"} if memory is None else memory.status()
