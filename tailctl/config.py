@@ -243,9 +243,10 @@ class PPCConfig:
     mocap_timeout_ms: float = span(20.0, 5_000.0, "ms", default=100.0)
     feedback_max_mm: float = span(0.0, 100.0, "mm", default=35.0)
     # Reach (tailctl.ppc.feedback): once the tail has shown that it needs aims further than
-    # feedback_max_mm, an aim may go this far; the part past feedback_max_mm goes on in
-    # pressure space along the IK's trend. At most feedback_max_mm: never.
-    feedback_reach_mm: float = span(0.0, 200.0, "mm", default=60.0)
+    # feedback_max_mm, an aim may go 25 mm further, and 25 more each time it shows that is
+    # not enough, up to this; the part past feedback_max_mm goes on in pressure space along
+    # the IK's trend. At most feedback_max_mm: never.
+    feedback_reach_mm: float = span(0.0, 200.0, "mm", default=100.0)
     # Learning per lap (tailctl.ppc.laps): on a path that repeats, the aims learn from the
     # earlier laps' tip error, within feedback_max_mm.
     lap_learning: bool = True

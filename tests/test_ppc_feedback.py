@@ -158,10 +158,15 @@ def test_the_correction_is_bounded() -> None:
 FAR_SHORT = AffinePlant(np.eye(2) * 0.55, np.array([0.0, -3.0]))
 
 
+#: Further short still (continuum tails 3 and the continuum's held-out tail went 0.44): a
+#: 60 mm circle needs aims 75 mm and more from their targets.
+FURTHER_SHORT = AffinePlant(np.eye(2) * 0.44, np.array([0.0, -10.0]))
+
+
 def _reach_run(
-    tuning: FeedbackTuning, speed_mm_s: float = 75.0
+    tuning: FeedbackTuning, speed_mm_s: float = 75.0, plant: AffinePlant = FAR_SHORT
 ) -> tuple[np.ndarray, TipFeedback, list[int]]:
-    """Five circles with a camera on `FAR_SHORT`: the tip error per tick, the feedback, and
+    """Five circles with a camera on ``plant``: the tip error per tick, the feedback, and
     the ticks whose aim had a part beyond the IK's bound."""
     fb = TipFeedback("auto", tuning)
     targets = np.concatenate([circle(speed_mm_s=speed_mm_s)] * 5)
@@ -176,7 +181,7 @@ def _reach_run(
         if fb.beyond != (0.0, 0.0):
             beyond.append(tick + LAG)
         if tick in aims:
-            y = FAR_SHORT.tip(aims[tick])
+            y = plant.tip(aims[tick])
             fb.observe(tick, y)
             fb.mocap(tick, y, now=tick)
             errors.append(np.linalg.norm(y - targets[tick]))
@@ -191,11 +196,29 @@ def test_a_tail_far_short_of_its_aims_gets_reach_and_reaches() -> None:
     errors, fb, beyond = _reach_run(tuning)
     capped, capped_fb, none = _reach_run(dataclasses.replace(tuning, reach_mm=tuning.max_mm))
     lap = len(circle(speed_mm_s=75.0))
-    assert fb.reach and fb.figures()["reach"] is True
-    assert not capped_fb.reach and none == []
+    assert fb.reach and fb.figures()["reach_mm"] == tuning.max_mm + tuning.reach_step_mm
+    assert not capped_fb.reach and capped_fb.figures()["reach_mm"] is None and none == []
     assert beyond[0] >= tuning.reach_ticks  # nothing went on before the tail showed it needs it
     assert capped[-lap:].mean() > 5.0  # held to the bound, it stays millimetres short
     assert errors[-lap:].mean() < 0.1 * capped[-lap:].mean()
+
+
+def test_a_tail_further_short_steps_its_reach_up_at_a_speed_it_can_follow() -> None:
+    """Where the first step of reach is not enough, the bound steps up again after another
+    ``reach_ticks`` past it, to ``reach_mm`` at most; not on a target faster than
+    ``step_speed_mm_s`` (a stiffer twin's square at 85 mm/s, near its airflow limit, ran its
+    aims to each bound and lost 0.3 points: docs/results.md, *Reach*)."""
+    tuning = FeedbackTuning(lag_ticks=LAG)
+    errors, fb, _ = _reach_run(tuning, plant=FURTHER_SHORT)
+    first, firsts, _ = _reach_run(
+        dataclasses.replace(tuning, reach_mm=tuning.max_mm + tuning.reach_step_mm),
+        plant=FURTHER_SHORT,
+    )
+    assert firsts.reach and fb.figures()["reach_mm"] > firsts.figures()["reach_mm"]
+    lap = len(circle(speed_mm_s=75.0))
+    assert errors[-lap:].mean() < 0.3 * first[-lap:].mean()  # 2.1 mm against 8.5
+    _, fast, _ = _reach_run(tuning, speed_mm_s=85.0, plant=FURTHER_SHORT)
+    assert fast.figures()["reach_mm"] == tuning.max_mm + tuning.reach_step_mm
 
 
 def test_a_target_faster_than_the_tail_can_go_does_not_get_reach() -> None:
@@ -213,7 +236,7 @@ def test_aims_a_few_mm_past_the_bound_do_not_get_reach() -> None:
     5 mm past the bound for good, which the bound costs little and reach would not repay."""
     fb = TipFeedback("auto", FeedbackTuning(lag_ticks=LAG))
     _track(fb, AffinePlant(np.eye(2) * 0.6, np.zeros(2)), circle(speed_mm_s=75.0), 3, mocap=True)
-    assert fb._beyond_ticks > 2 * fb.tuning.reach_ticks  # beyond, on and on …
+    assert fb.reach_bound.beyond_ticks > 2 * fb.tuning.reach_ticks  # beyond, on and on …
     assert not fb.reach and fb.beyond == (0.0, 0.0)  # … by too little
 
 
@@ -229,7 +252,7 @@ def test_a_start_from_rest_does_not_get_reach() -> None:
     aims: dict[int, np.ndarray] = {}
     for tick in range(len(targets) - LAG):
         aims[tick + LAG] = _whole_aim(fb, tick + LAG, targets[tick + LAG])
-        most = max(most, fb._beyond_ticks)
+        most = max(most, fb.reach_bound.beyond_ticks)
         if tick in aims:
             # At most 100 mm/s towards where the chain puts this aim.
             step = SHRUNK_TURNED.tip(aims[tick]) - tip

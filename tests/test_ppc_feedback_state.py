@@ -214,7 +214,11 @@ def _corrupt(data: dict, how: str) -> bytes | None:
     elif how == "no ringing":
         del learned["ringing"]
     elif how == "no reach":
-        del learned["reach"]
+        del learned["reach_mm"]
+    elif how == "reach":
+        learned["reach_mm"] = -60.0
+    elif how == "reach flag":
+        learned["reach_mm"] = True
     elif how == "folder":
         return None
     return json.dumps(data).encode()
@@ -234,7 +238,9 @@ def _corrupt(data: dict, how: str) -> bytes | None:
         ("saved_at", "corrupt: saved_at is not a time"),
         ("ringing", "corrupt: learned.ringing is not true or false"),
         ("no ringing", "corrupt: learned.ringing is not true or false"),
-        ("no reach", "corrupt: learned.reach is not true or false"),
+        ("no reach", "corrupt: learned.reach_mm is not a distance in mm"),
+        ("reach", "corrupt: learned.reach_mm is not a distance in mm"),
+        ("reach flag", "corrupt: learned.reach_mm is not a distance in mm"),
         ("folder", "unreadable: Is a directory"),
     ],
 )
@@ -259,24 +265,24 @@ def test_a_corrupt_or_unreadable_state_is_refused_with_one_warning(
     assert fb.learned() == TipFeedback("auto", fb.tuning).learned()  # the identity, untouched
 
 
-@pytest.mark.parametrize("flag", ["ringing", "reach"])
+@pytest.mark.parametrize(("key", "none", "showed"), [("ringing", False, True), ("reach_mm", 0, 85)])
 def test_what_a_tail_showed_it_needs_is_kept_across_a_restart(
-    cfg: Config, models: Models, tmp_path: Path, flag: str
+    cfg: Config, models: Models, tmp_path: Path, key: str, none: object, showed: object
 ) -> None:
-    """Whether the loop rang on this tail (it then learns from low-passed pairs) and whether
+    """Whether the loop rang on this tail (it then learns from low-passed pairs) and how far
     it needs reach (aims past ``max_mm`` go on in pressure space) are kept: both hold from the
     first tick after a restart."""
     path = tmp_path / FILENAME
     memory = _memory(cfg, pipeline_from_config(cfg, models), path)
-    assert _saved_state(memory)["learned"][flag] is False
+    assert _saved_state(memory)["learned"][key] == none
     fb = memory.feedback
-    fb.restore(dataclasses.replace(fb.learned(), **{flag: True}))
+    fb.restore(dataclasses.replace(fb.learned(), **{key: showed}))
     assert memory.save(now=2_000.0)
-    assert json.loads(path.read_text())["learned"][flag] is True
+    assert json.loads(path.read_text())["learned"][key] == showed
     pipeline = pipeline_from_config(cfg, models)
     assert _memory(cfg, pipeline, path).load() is True
     assert isinstance(pipeline.feedback, TipFeedback)
-    assert getattr(pipeline.feedback, flag) is True
+    assert getattr(pipeline.feedback.learned(), key) == showed
 
 
 def test_the_state_is_written_atomically_and_a_failed_write_keeps_the_old_one(

@@ -494,7 +494,7 @@ def test_an_aim_past_the_iks_bound_goes_on_along_the_iks_trend() -> None:
     learned = Learned((0.5, 0.0, 0.0, 0.5, 0.0, -0.1), tuple(np.eye(3).ravel() * 1e-4), (0.0, 0.0))
     aimer, shadow = (TipFeedback("estimate", FeedbackTuning(lag_ticks=6)) for _ in range(2))
     for fb in (aimer, shadow):
-        fb.restore(dataclasses.replace(learned, reach=True))
+        fb.restore(dataclasses.replace(learned, reach_mm=60.0))
     reaching = Pipeline(models, "ppc-ahead", LO, HI, ahead_ticks=6, feedback=aimer)
     plain = Pipeline(models, "ppc-ahead", LO, HI, ahead_ticks=6)
     trend = kpa_per_mm(models.nets["ik"])

@@ -42,7 +42,10 @@ def test_an_ik_whose_pressures_ignore_the_target_has_no_trend_and_aims_stop_at_t
     fb = TipFeedback("estimate", FeedbackTuning(lag_ticks=6))
     fb.restore(
         Learned(
-            (0.5, 0.0, 0.0, 0.5, 0.0, 0.0), tuple(np.eye(3).ravel() * 1e-4), (0.0, 0.0), reach=True
+            (0.5, 0.0, 0.0, 0.5, 0.0, 0.0),
+            tuple(np.eye(3).ravel() * 1e-4),
+            (0.0, 0.0),
+            reach_mm=60.0,
         )
     )
     reaching = Pipeline(models, "ppc-ahead", 40.0, 210.0, ahead_ticks=6, feedback=fb)

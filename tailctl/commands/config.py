@@ -163,7 +163,8 @@ MEANINGS: dict[str, str] = {
     ),
     "PPCConfig.feedback_reach_mm": (
         "farthest an aim may go once the tail needs more than `feedback_max_mm` (the rest "
-        "goes on as pressures along the IK's trend); at most `feedback_max_mm`: never"
+        "goes on as pressures along the IK's trend), reached 25 mm at a time as the tail "
+        "shows it needs it; at most `feedback_max_mm`: never"
     ),
     "PPCConfig.lap_learning": "on a path that repeats, learn a correction per phase of the lap",
     "PPCConfig.feedback_state": (

@@ -41,10 +41,12 @@ A chain whose gain is well below one (another mechanism on the twin's models: 0.
 aims twice the target and more, far outside what the IK was trained on, where its pressures
 stop following its trend. Once the model's own aim has been further than ``max_mm`` from its
 target for 2 s in a row, by 12 mm on average (a twin tail near its airflow limit strays a few
-mm beyond at speed), the tail needs reach: from then on an aim may go ``reach_mm`` from
-its target, the IK is given the part within ``max_mm``, and the rest (`beyond`) goes on in
-pressure space along the IK's linear trend (`tailctl.ppc.reach`, applied by the pipeline).
-A twin tail's model stays within the bound, bar a start's transient of about a second.
+mm beyond at speed), the tail needs reach: from then on an aim may go ``reach_step_mm``
+further from its target, the IK is given the part within ``max_mm``, and the rest (`beyond`)
+goes on in pressure space along the IK's linear trend (`tailctl.ppc.reach`, applied by the
+pipeline). Each time the model's aim is as long and as far past the new bound, at a speed
+well inside the airflow limit, the bound steps up again, to ``reach_mm`` at most. A twin
+tail's model stays within the bound, bar a start's transient of about a second.
 
 Scalar arithmetic, a few 3-vector products a tick; the daemon's limits still clamp every
 set-point, and the correction itself is bounded (`FeedbackTuning.max_mm`, ``reach_mm``).
@@ -67,6 +69,7 @@ from tailctl.ppc.highpass import HighPass
 from tailctl.ppc.laps import LapLearner
 from tailctl.ppc.learned import SCALE, Learned
 from tailctl.ppc.notch import Notch
+from tailctl.ppc.reach_bound import ReachBound
 
 #: What the daemon can be told (``ppc.feedback``) and what can be in effect.
 SETTINGS = ("auto", "off", "estimate", "mocap")
@@ -79,7 +82,7 @@ _HISTORY = 128  # ticks of aims kept for pairing (≫ the lag plus the mocap lat
 
 
 #: A `Learned` as the tick reads it: the model pair, the hand-over offset, ringing, reach.
-_Restored = tuple[tuple[list[float], list[float]], tuple[float, float], bool, bool]
+_Restored = tuple[tuple[list[float], list[float]], tuple[float, float], bool, float]
 
 
 def bounded(ty: float, tz: float, cy: float, cz: float, max_mm: float) -> tuple[float, float]:
@@ -126,6 +129,7 @@ class TipFeedback:
         )
         self._aims: list[tuple[float, float]] = [(0.0, 0.0)] * _HISTORY  # by aim tick
         self._aimed = [-1] * _HISTORY  # which tick each row is for
+        self._targets: list[tuple[float, float]] = [(0.0, 0.0)] * _HISTORY
         self._clipped = [False] * _HISTORY
         self._est: list[tuple[float, float]] = [(0.0, 0.0)] * _HISTORY
         self._est_tick = [-1] * _HISTORY
@@ -145,12 +149,9 @@ class TipFeedback:
         self._smooth = [0.0] * 8
         self._smooth_tick = -2
         self._smooth_n = 0
-        # Reach: whether the tail needs it, the ticks in a row the model's aim was beyond
-        # max_mm, the last target with its tick, and the part of the last aim that goes on in
-        # pressure space.
-        self._reach = False
-        self._last_target = (0.0, 0.0, -2)
-        self._beyond_ticks, self._beyond_mm = 0, 0.0  # the run beyond: ticks, recent excess
+        #: How far an aim may go from its target: further once the tail needs reach.
+        self.reach_bound = ReachBound(self.tuning, period_s)
+        #: The part of the last aim past ``max_mm``: it goes on in pressure space.
         self.beyond: tuple[float, float] = (0.0, 0.0)
         # A `Learned` to take up at the next reset, as the lists and tuple the tick reads.
         self._restore: _Restored | None = None
@@ -173,7 +174,8 @@ class TipFeedback:
         """What is learned of the tail now. Safe from another thread: the tick replaces the
         model pair and the offset tuple on every update, never changes one in place."""
         theta, cov = self._model
-        return Learned(tuple(theta), tuple(cov), self._offset, self._ringing, self._reach)
+        reach = self.reach_bound.kept_mm
+        return Learned(tuple(theta), tuple(cov), self._offset, self._ringing, reach)
 
     def restore(self, learned: Learned) -> None:
         """Go on from ``learned`` (checked by `implausible`) instead of the identity; only
@@ -181,7 +183,7 @@ class TipFeedback:
         self._model = (list(learned.theta), list(learned.cov))
         self._offset = learned.handover_mm
         self._ringing = learned.ringing
-        self._reach = learned.reach
+        self.reach_bound.restore(learned.reach_mm)
 
     def restore_at_reset(self, learned: Learned) -> None:
         """`restore` at the next `reset` (the daemon resets on resume), from another thread:
@@ -190,7 +192,7 @@ class TipFeedback:
             (list(learned.theta), list(learned.cov)),
             learned.handover_mm,
             learned.ringing,
-            learned.reach,
+            learned.reach_mm,
         )
 
     def reset(self) -> None:
@@ -199,8 +201,9 @@ class TipFeedback:
         lap corrections) does not."""
         if self._restore is not None:
             restored, self._restore = self._restore, None
-            self._model, self._offset, self._ringing, self._reach = restored
-        self._beyond_ticks, self._beyond_mm = 0, 0.0
+            self._model, self._offset, self._ringing, reach_mm = restored
+            self.reach_bound.restore(reach_mm)
+        self.reach_bound.reset()
         self.beyond = (0.0, 0.0)
         self.camera.reset()
         self._notch.reset()
@@ -220,7 +223,8 @@ class TipFeedback:
         cy, cz = ty, tz
         on = self.source != "off"
         tuning = self.tuning
-        bound = tuning.reach_mm if self._reach else tuning.max_mm
+        reach = self.reach_bound
+        bound = reach.bound
         if on:
             # theta rows are the regressors (c_y, c_z, 1), its columns the outputs (y, z).
             a00, a10, a01, a11, o0, o1 = self._model[0]
@@ -231,8 +235,8 @@ class TipFeedback:
             # `bounded`, written out: its size is also what reach watches.
             dy, dz = cy - ty, cz - tz
             size = math.hypot(dy, dz)
-            if not self._reach and (size > tuning.max_mm or self._beyond_ticks):
-                self._watch_reach(tick, ty, tz, size)
+            if bound < tuning.reach_mm and (size > bound or reach.beyond_ticks):
+                reach.watch(tick, ty, tz, size)
             if size > bound:
                 k = bound / size
                 cy, cz = ty + dy * k, tz + dz * k
@@ -240,6 +244,7 @@ class TipFeedback:
         # The model's regressor is its own aim: the lap correction is what it cannot represent.
         self._aims[row] = (cy / SCALE, cz / SCALE)
         self._aimed[row] = tick
+        self._targets[row] = (ty, tz)
         self._clipped[row] = False
         if self.laps is not None:
             dy, dz = self.laps.correction(tick, (ty, tz))
@@ -248,36 +253,16 @@ class TipFeedback:
         if self._ringing and on:
             dy, dz = self._notch.step(cy - ty, cz - tz)
             cy, cz = bounded(ty, tz, ty + dy, tz + dz, bound)
-        if self._reach:
+        if bound > tuning.max_mm:
             iy, iz = bounded(ty, tz, cy, cz, tuning.max_mm)
             self.beyond = (cy - iy, cz - iz)
             cy, cz = iy, iz
         return np.array((cy, cz))
 
-    def _watch_reach(self, tick: int, ty: float, tz: float, size: float) -> None:
-        """Follow the run of ticks in a row whose model's own aim is ``size`` > ``max_mm``
-        from its target (ty, tz): long enough and far enough beyond, at a speed the tail can
-        go, and the tail needs reach."""
-        tuning = self.tuning
-        ly, lz, last = self._last_target
-        self._last_target = (ty, tz, tick)
-        speed = math.hypot(ty - ly, tz - lz) / self._period_s if tick == last + 1 else 0.0
-        if size <= tuning.max_mm or speed > tuning.reach_speed_mm_s:
-            self._beyond_ticks, self._beyond_mm = 0, 0.0
-            return
-        if tuning.reach_mm <= tuning.max_mm:
-            return
-        # How far beyond, over the last ≈ 0.5 s: a start's travel merges into the run after it.
-        excess = size - tuning.max_mm
-        self._beyond_mm += (excess - self._beyond_mm) * (0.04 if self._beyond_ticks else 1.0)
-        self._beyond_ticks += 1
-        if self._beyond_ticks >= tuning.reach_ticks and self._beyond_mm >= tuning.reach_excess_mm:
-            self._reach = True
-
     @property
     def reach(self) -> bool:
         """The tail needs reach: aims past ``max_mm`` go on in pressure space (`beyond`)."""
-        return self._reach
+        return self.reach_bound.bound > self.tuning.max_mm
 
     def clipped(self, tick: int) -> None:
         """The aim at ``tick`` needed a set-point beyond a pressure limit: the tip could not
@@ -350,6 +335,9 @@ class TipFeedback:
             self._smooth_tick = -2  # the low-pass restarts after the gap or the clipped aim
             return  # no aim for that tick (a gap, too long ago), or one the tail could not follow
         f0, f1 = self._aims[row]  # the regressor is (f0, f1, 1)
+        if self.reach_bound.listening:
+            ty, tz = self._targets[row]
+            self.reach_bound.error(tick, (y - ty) ** 2 + (z - tz) ** 2)
         y, z = y / SCALE, z / SCALE
         if self._ringing:
             self._learn_smoothed(tick, f0, f1, y, z)
@@ -458,7 +446,7 @@ class TipFeedback:
             "offset_mm": [round(t20 * SCALE, 2), round(t21 * SCALE, 2)],
             "handover_mm": [round(v, 2) for v in self._offset],
             "ringing": self._ringing,
-            "reach": self._reach,
+            "reach_mm": round(self.reach_bound.bound, 1) if self.reach else None,
             "laps": None if self.laps is None else self.laps.figures(),
             "mocap_accepted": self.mocap_accepted,
         }

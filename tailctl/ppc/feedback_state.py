@@ -197,14 +197,16 @@ class FeedbackMemory:
         )
         if theta is None or cov is None or handover is None:
             return self._refuse("corrupt", "learned needs theta[6], cov[9], handover_mm[2]")
-        ringing, reach = got.get("ringing"), got.get("reach")
-        for name, flag in (("ringing", ringing), ("reach", reach)):
-            if not isinstance(flag, bool):
-                return self._refuse("corrupt", f"learned.{name} is not true or false")
+        ringing = got.get("ringing")
+        if not isinstance(ringing, bool):
+            return self._refuse("corrupt", "learned.ringing is not true or false")
+        reach = got.get("reach_mm")
+        if isinstance(reach, bool) or not isinstance(reach, int | float) or not reach >= 0.0:
+            return self._refuse("corrupt", "learned.reach_mm is not a distance in mm")
         saved_at = data.get("saved_at")
         if not isinstance(saved_at, int | float) or not math.isfinite(saved_at):
             return self._refuse("corrupt", "saved_at is not a time")
-        learned = Learned(theta, cov, (handover[0], handover[1]), bool(ringing), bool(reach))
+        learned = Learned(theta, cov, (handover[0], handover[1]), ringing, float(reach))
         why = implausible(learned, self.feedback.tuning)
         if why is not None:
             return self._refuse("corrupt", why)
@@ -274,7 +276,7 @@ class FeedbackMemory:
                     "cov": list(learned.cov),
                     "handover_mm": list(learned.handover_mm),
                     "ringing": learned.ringing,
-                    "reach": learned.reach,
+                    "reach_mm": learned.reach_mm,
                 },
             }
             text = (json.dumps(data, indent=1) + "\n").encode()

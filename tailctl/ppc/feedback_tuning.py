@@ -55,10 +55,23 @@ class FeedbackTuning:
     #: average (``reach_mm`` ≤ ``max_mm``: never). A twin tail's start goes 40 mm beyond for
     #: under 50 ticks; a stiffer twin near its airflow limit 4–11 mm for longer; the
     #: continuum's gain shortfall 11–86 mm for 100–1000 ticks (docs/results.md).
+    #: The bound goes ``reach_step_mm`` further each time (35 → 60 → 85 → 100 by default): a
+    #: tail 0.44 short of its aims (the continuum's, on the twin's models) needs 75–100 mm.
     reach_mm: float = PPCConfig.feedback_reach_mm
+    reach_step_mm: float = 25.0
     reach_ticks: int = 100
     reach_excess_mm: float = 12.0
     #: A target faster than this says nothing of the chain's reach (faster than the twin's
     #: airflow lets its tip go, ≈ 98 mm/s at peak: its aims run away at any bound), and
-    #: restarts the run.
+    #: restarts the run; past the first step, faster than ``step_speed_mm_s`` does: a twin
+    #: 1.5–1.75× stiffer, near its airflow limit on the square at 85 mm/s, ran its aims to
+    #: each further bound and lost 0.34 points (docs/results.md, *Reach in steps*).
     reach_speed_mm_s: float = 90.0
+    step_speed_mm_s: float = 80.0
+    #: A further step is kept when the tip's error over ``trial_ticks``, from
+    #: ``trial_settle_ticks`` after it, is under ``trial_keep`` of the run's before it
+    #: (`tailctl.ppc.reach_bound`).
+    trial_settle_ticks: int = 50
+    trial_ticks: int = 150
+    trial_keep: float = 0.9
+    step_error_mm: float = 8.0

@@ -20,15 +20,19 @@ class Learned:
     (theta, row-major 3 × 2 with rows c_y, c_z, 1, in units of `SCALE`), how sure it is of it
     (the Kalman covariance, row-major 3 × 3: a restored model moves as slowly as the one that
     was running), mocap − estimate (the estimator's error on this tail, for the hand-over),
-    whether the loop has rung on it (it learns from low-passed pairs) and whether it needs
-    reach (aims past ``max_mm`` go on in pressure space).
+    whether the loop has rung on it (it learns from low-passed pairs) and how far it needs
+    reach (aims past ``max_mm`` go on in pressure space, up to ``reach_mm``; 0: not at all).
     """
 
     theta: tuple[float, ...]
     cov: tuple[float, ...]
     handover_mm: tuple[float, float]
     ringing: bool = False
-    reach: bool = False
+    reach_mm: float = 0.0  # 0: no reach yet
+
+    @property
+    def reach(self) -> bool:
+        return self.reach_mm > 0.0
 
 
 def implausible(learned: Learned, tuning: FeedbackTuning) -> str | None:
@@ -46,8 +50,11 @@ def implausible(learned: Learned, tuning: FeedbackTuning) -> str | None:
         return f"gains {t[0]:.3g}, {t[3]:.3g} outside {lo:g}–{hi:g}"
     if abs(t[1]) > cross or abs(t[2]) > cross:
         return f"cross gains {t[1]:.3g}, {t[2]:.3g} beyond ±{tuning.max_cross:g}"
-    if learned.reach and tuning.reach_mm <= tuning.max_mm:
-        return f"reach, with reach_mm {tuning.reach_mm:g} not beyond max_mm {tuning.max_mm:g}"
+    if learned.reach and not tuning.max_mm < learned.reach_mm <= tuning.reach_mm:
+        return (
+            f"reach to {learned.reach_mm:g} mm, outside max_mm {tuning.max_mm:g} to "
+            f"reach_mm {tuning.reach_mm:g}"
+        )
     offsets = (t[4] * SCALE, t[5] * SCALE, *handover)
     if max(abs(v) for v in offsets) > tuning.workspace_mm:
         return f"an offset beyond the workspace's {tuning.workspace_mm:g} mm"
