@@ -133,6 +133,25 @@ def test_a_loop_that_rings_learns_from_smoothed_pairs_and_stops_ringing() -> Non
     assert ringing and error < 1.0
 
 
+def _burst(ticks: int) -> TipFeedback:
+    """A held target whose tip swings 30 mm at 3.5 Hz for ``ticks``, then stays still."""
+    fb = TipFeedback("estimate", FeedbackTuning(lag_ticks=LAG))
+    for tick in range(ticks + 300):
+        fb.aim(tick, np.zeros(2))
+        swing = 30.0 * math.sin(2 * math.pi * 3.5 * 0.02 * tick) if tick < ticks else 0.0
+        fb.observe(tick, np.array([swing, 0.0]))
+    return fb
+
+
+def test_only_a_loop_loud_for_ring_ticks_in_a_row_has_rung() -> None:
+    """A start or the bucket pick stays loud for at most 52 ticks on the twin's tails; the
+    continuum's loops with the shipped models rang for 126 ticks, fell quiet and rang again
+    (docs/results.md, *Listening for ringing sooner*)."""
+    ticks = FeedbackTuning().ring_ticks
+    assert not _burst(ticks // 2).ringing
+    assert _burst(ticks + 40).ringing
+
+
 def test_a_tail_that_does_not_ring_learns_from_every_pair() -> None:
     fb = TipFeedback("auto", FeedbackTuning(lag_ticks=LAG))
     errors = _track(fb, SHRUNK_TURNED, circle(speed_mm_s=75.0), loops=4, mocap=True)

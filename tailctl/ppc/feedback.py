@@ -29,7 +29,7 @@ the feedback learns from the estimate with the camera's offset instead of from t
 The model is learned from every tick's pair (aim, tip) until the loop rings: on a lightly
 damped tail the tip's ringing moves the model, whose aims feed it back, and with a camera
 and another tail's models the loop sustained 11–17 mm RMS at the tail's mode (continuum tails
-3 and 7). A loop whose innovation stays loud above ≈ 3 Hz for 3 s has rung; from then on it
+3 and 7). A loop whose innovation stays loud above ≈ 3 Hz for 2 s has rung; from then on it
 learns from the pairs low-passed (aim and tip alike, so the affine fit is unchanged), which
 no longer carry the mode (`FeedbackTuning.ring_mm`), and the aims' correction goes through
 a notch at the loop's oscillation (`tailctl.ppc.notch`).

@@ -40,7 +40,7 @@ class FeedbackTuning:
     #: (docs/results.md). Then the pairs are low-passed by two stages of ``smooth`` a tick
     #: (≈ 1 Hz).
     ring_mm: float = 4.0
-    ring_ticks: int = 150  # … for this many ticks in a row: a start or a big move is shorter
+    ring_ticks: int = 100  # … for this many ticks in a row: a start or a big move is shorter
     ring_smooth: float = 0.3
     smooth: float = 0.118
     smooth_settle: int = 30  # ticks of consecutive pairs before a smoothed pair is used
