@@ -226,7 +226,7 @@ def test_a_tail_further_short_steps_its_reach_up_at_a_speed_it_can_follow() -> N
     """Where the first step of reach is not enough, the bound steps up again after another
     ``reach_ticks`` past it, to ``reach_mm`` at most; not on a target faster than
     ``step_speed_mm_s`` (a stiffer twin's square at 85 mm/s, near its airflow limit, ran its
-    aims to each bound and lost 0.3 points: docs/results.md, *Reach*)."""
+    aims to each bound and lost 0.3 points: docs/results.md, *Reach in steps*)."""
     tuning = FeedbackTuning(lag_ticks=LAG)
     errors, fb, _ = _reach_run(tuning, plant=FURTHER_SHORT)
     first, firsts, _ = _reach_run(

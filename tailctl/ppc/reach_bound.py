@@ -11,9 +11,11 @@ A tail far short of its aims (0.44 of them: the continuum's tails on the twin's 
 for 75–100 mm, so the bound steps up again on the same evidence, to ``reach_mm`` at most. But a
 stiff twin near its airflow limit asks as far: there the tip is short because it cannot go
 faster, and larger aims only wind up (the 1.75× stiff twin's square lost 0.7 points). So a
-further step is a trial: the tip's error over ``trial_ticks`` after it (once the aims have
-settled) must be under ``trial_keep`` of its error over the run that asked for it, or the
-bound goes back and stays there until the next start.
+further step is taken only at a target slower than ``step_speed_mm_s`` and with the tip
+``step_error_mm`` or more off over the run that asked for it (the stiff twin's: a few mm), and
+on trial: the tip's error over ``trial_ticks`` after it (once the aims have settled) must be
+under ``trial_keep`` of its error over that run, or the bound goes back and stays there until
+the next start (docs/results.md, *Reach in steps*).
 
 Scalar arithmetic: `watch` runs on the aim's path, `error` on every tick learned from while
 a run or a trial is open (`listening`).
