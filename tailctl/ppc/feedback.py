@@ -113,7 +113,6 @@ class TipFeedback:
         #: Learning per lap on a repeating path (`tailctl.ppc.laps`), on top of the model.
         self.laps = laps
         self._jump_ticks = max(1, round(JUMP_WINDOW_S / period_s))
-        self._period_s = period_s
         self.mocap_accepted = 0
         self.mocap_dropped: dict[str, int] = {"non-finite": 0, "workspace": 0, "jump": 0}
         # Plain floats, not numpy: a handful of 3-vector products a tick cost several times
@@ -235,7 +234,7 @@ class TipFeedback:
             # `bounded`, written out: its size is also what reach watches.
             dy, dz = cy - ty, cz - tz
             size = math.hypot(dy, dz)
-            if bound < tuning.reach_mm and (size > bound or reach.beyond_ticks):
+            if size > bound or reach.beyond_ticks:
                 reach.watch(tick, ty, tz, size)
             if size > bound:
                 k = bound / size
